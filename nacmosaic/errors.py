@@ -1,0 +1,40 @@
+"""Error types. Every user-facing failure is a :class:`NacMosaicError` whose message names the
+file (or option) and the problem in one line; the CLI prints it without a traceback.
+
+Subclasses also inherit the builtin they resemble, so callers may catch ``ValueError`` or
+``OSError`` as usual.
+"""
+
+from __future__ import annotations
+
+
+class NacMosaicError(Exception):
+    """Root of all nacmosaic errors. ``str(err)`` is a complete one-line message."""
+
+
+class InputError(NacMosaicError, ValueError):
+    """A parameter or option value is invalid (e.g. sun elevation outside 0-90 deg)."""
+
+
+class RasterReadError(NacMosaicError, OSError):
+    """A file could not be read as a raster, or its contents are unusable."""
+
+
+class UnsupportedFormatError(RasterReadError):
+    """A file exists but is not in a format nacmosaic reads."""
+
+
+class OutputError(NacMosaicError, OSError):
+    """An output cannot be written (exists without --overwrite, equals an input, holds other data)."""
+
+
+class DatasetError(NacMosaicError, ValueError):
+    """A dataset directory or manifest is missing, corrupt or inconsistent."""
+
+
+class ModelError(NacMosaicError, ValueError):
+    """A model file or checkpoint is missing, corrupt, fails its checksum or mismatches its config."""
+
+
+class RegistrationError(NacMosaicError, RuntimeError):
+    """Frames could not be registered (no overlap, too few inliers, disconnected graph)."""
