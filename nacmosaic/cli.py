@@ -17,13 +17,16 @@ from nacmosaic.errors import NacMosaicError
 
 
 class _OneLineErrors(TyperGroup):
-    """Turn library errors into click's one-line ``Error: ...`` (exit code 1), no traceback."""
+    """Turn library errors into a one-line ``Error: ...`` on stderr (exit code 1), no traceback."""
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except NacMosaicError as err:
-            raise click.ClickException(str(err)) from None
+            # typer vendors its own click, so a click.ClickException would not be caught by it:
+            # print the one-line message ourselves and exit non-zero.
+            typer.echo(f"Error: {err}", err=True)
+            raise typer.Exit(1) from None
 
 
 app = typer.Typer(
@@ -46,6 +49,8 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
         handlers=[RichHandler(console=None, show_path=False, show_time=False)],
         force=True,
     )
+    # GDAL reports every failed open at INFO through rasterio; the one-line error says it better.
+    logging.getLogger("rasterio").setLevel(logging.WARNING)
 
 
 def _register_commands() -> None:

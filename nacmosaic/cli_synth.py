@@ -1,9 +1,157 @@
-"""CLI commands for the synth stage (registered by :mod:`nacmosaic.cli`)."""
+"""CLI commands for the synth stage (registered by :mod:`nacmosaic.cli`): ``nacmosaic synth ...``.
+
+Each command parses and validates options and calls one library function; library modules are
+imported inside the commands so ``nacmosaic --help`` stays light.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
+
+from nacmosaic.errors import InputError
+
+synth_app = typer.Typer(no_args_is_help=True, add_completion=False,
+                        help="Synthetic lunar DEMs, renders and pair datasets with ground truth.")
+
+
+def parse_size(text: str, option: str) -> tuple[int, int]:
+    """``"N"`` -> (N, N); ``"WxH"`` -> (W, H) pixels (width first)."""
+    parts = text.lower().replace("*", "x").split("x")
+    try:
+        values = [int(p) for p in parts]
+    except ValueError:
+        raise InputError(f"{option}: {text!r} is not N or WIDTHxHEIGHT") from None
+    if len(values) == 1:
+        values = values * 2
+    if len(values) != 2 or min(values) < 1:
+        raise InputError(f"{option}: {text!r} must be N or WIDTHxHEIGHT with positive integers")
+    return values[0], values[1]
+
+
+def _dem_arg(dem: Optional[Path], size: Optional[str], pixel_size: float, preset: str, seed: int):
+    from synth.pairs import DemSpec
+
+    if dem is not None and size is not None:
+        raise InputError("--dem and --size are exclusive: give a DEM file or a size to generate")
+    if dem is not None:
+        return dem
+    w, h = parse_size(size or "2048", "--size")
+    return DemSpec((h, w), pixel_size=pixel_size, preset=preset, seed=seed)
+
+
+@synth_app.command("dem")
+def dem_cmd(
+    out: Path = typer.Option(..., "--out", help="Output GeoTIFF (.tif)."),
+    size: str = typer.Option("2048", "--size", help="N or WIDTHxHEIGHT pixels."),
+    pixel_size: float = typer.Option(10.0, "--pixel-size", help="Metres per pixel."),
+    preset: str = typer.Option("highlands", "--preset", help="Terrain preset: highlands, mare, nac."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same DEM)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
+) -> None:
+    """Generate a procedural lunar DEM and write it as a GeoTIFF."""
+    from synth.figures import write_procedural_dem
+
+    w, h = parse_size(size, "--size")
+    write_procedural_dem(out, (h, w), pixel_size=pixel_size, preset=preset, seed=seed, overwrite=overwrite)
+    typer.echo(f"wrote {out}")
+
+
+@synth_app.command("render")
+def render_cmd(
+    dem: Path = typer.Argument(..., help="DEM file (GeoTIFF, PDS3 .IMG/.LBL, ISIS3 .cub)."),
+    azimuth: float = typer.Option(..., "--azimuth", help="Sun azimuth, deg clockwise from north (up)."),
+    elevation: float = typer.Option(..., "--elevation", help="Sun elevation above the horizon, 0-90 deg."),
+    out: Path = typer.Option(..., "--out", help="Output 8-bit PNG."),
+    photometry: str = typer.Option("lunar_lambert", "--photometry", help="lunar_lambert, lommel_seeliger or lambert."),
+    noise: float = typer.Option(0.0, "--noise", help="Sensor noise standard deviation (see synth.render.quantise)."),
+    shadow_mask: Optional[Path] = typer.Option(None, "--shadow-mask", help="Also write the shadow mask PNG (255 = shadow)."),
+    seed: int = typer.Option(0, "--seed", help="Noise seed."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+) -> None:
+    """Render a DEM under one sun as a PNG a person can look at."""
+    from synth.figures import render_png
+
+    render_png(dem, out, azimuth, elevation, photometry=photometry, noise_std=noise,
+               shadow_mask=shadow_mask, seed=seed, overwrite=overwrite)
+    typer.echo(f"wrote {out}")
+
+
+@synth_app.command("ortho-pairs")
+def ortho_pairs_cmd(
+    out: Path = typer.Option(..., "--out", help="Dataset directory (created; rerun to resume)."),
+    dem: Optional[Path] = typer.Option(None, "--dem", help="DEM file; default: generate one of --size."),
+    size: Optional[str] = typer.Option(None, "--size", help="Generated DEM size, N or WIDTHxHEIGHT (default 2048)."),
+    pixel_size: float = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel."),
+    preset: str = typer.Option("highlands", "--preset", help="Generated DEM preset."),
+    dem_seed: int = typer.Option(0, "--dem-seed", help="Generated DEM seed (another seed = an unseen map)."),
+    seed: int = typer.Option(0, "--seed", help="Pair sampling seed."),
+    pairs: int = typer.Option(1000, "--pairs", help="Number of pairs."),
+    window: str = typer.Option("640x480", "--window", help="Window WIDTHxHEIGHT pixels."),
+    min_overlap: float = typer.Option(0.3, "--min-overlap", help="Minimum window overlap fraction."),
+    correspondences: int = typer.Option(64, "--correspondences", help="Correspondences stored per pair."),
+    shadow_opening: int = typer.Option(2, "--shadow-opening", help="Shadow opening radius px (0: drop any shadow)."),
+    noise: float = typer.Option(0.0, "--noise", help="Sensor noise standard deviation."),
+    split: str = typer.Option("train", "--split", help="Set name stored in meta.json: train, seen, unseen."),
+    cache_maps: Optional[Path] = typer.Option(None, "--cache-maps", help="Directory to keep rendered maps in."),
+) -> None:
+    """Ortho-to-ortho pairs: anchor-grid windows vs random observation windows under 68 suns."""
+    from synth.pairs import OrthoPairConfig, write_ortho_pairs
+
+    source = _dem_arg(dem, size, pixel_size, preset, dem_seed)
+    config = OrthoPairConfig(window=parse_size(window, "--window"), min_overlap=min_overlap,
+                             n_correspondences=correspondences, shadow_opening=shadow_opening,
+                             noise_std=noise)
+    write_ortho_pairs(out, source, pairs, config, seed=seed, split=split, cache_dir=cache_maps)
+    typer.echo(f"wrote {out}")
+
+
+@synth_app.command("persp-pairs")
+def persp_pairs_cmd(
+    out: Path = typer.Option(..., "--out", help="Dataset directory (created; rerun to resume)."),
+    set_name: str = typer.Option("A", "--set", help="A: pitch/roll 0-15 deg; B: 0-45 deg."),
+    dem: Optional[Path] = typer.Option(None, "--dem", help="DEM file; default: generate one of --size."),
+    size: Optional[str] = typer.Option(None, "--size", help="Generated DEM size, N or WIDTHxHEIGHT (default 2048)."),
+    pixel_size: float = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel."),
+    preset: str = typer.Option("highlands", "--preset", help="Generated DEM preset."),
+    dem_seed: int = typer.Option(0, "--dem-seed", help="Generated DEM seed (another seed = an unseen map)."),
+    seed: int = typer.Option(0, "--seed", help="Camera sampling seed."),
+    cams: int = typer.Option(10, "--cams", help="Number of cam0 positions (24 frames each)."),
+    image_size: str = typer.Option("640x480", "--image-size", help="Camera image WIDTHxHEIGHT pixels."),
+    correspondences: int = typer.Option(64, "--correspondences", help="Correspondences stored per pair."),
+) -> None:
+    """Perspective pairs: nadir cam0 vs tilted, shifted cam1 under 24 suns, with depth and pose."""
+    from synth.persp_pairs import PerspPairConfig, write_persp_pairs
+
+    source = _dem_arg(dem, size, pixel_size, preset, dem_seed)
+    w, h = parse_size(image_size, "--image-size")
+    config = PerspPairConfig.for_set(set_name, width=w, height=h, n_correspondences=correspondences)
+    write_persp_pairs(out, source, cams, config, seed=seed)
+    typer.echo(f"wrote {out}")
+
+
+@synth_app.command("contact-sheet")
+def contact_sheet_cmd(
+    out: Path = typer.Option(Path("samples/contact_sheet.png"), "--out", help="Output PNG."),
+    dem: Optional[Path] = typer.Option(None, "--dem", help="DEM file; default: generate one of --size."),
+    size: str = typer.Option("768", "--size", help="Generated DEM size, N or WIDTHxHEIGHT."),
+    pixel_size: float = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel."),
+    preset: str = typer.Option("highlands", "--preset", help="Generated DEM preset."),
+    seed: int = typer.Option(0, "--seed", help="Generated DEM seed."),
+    elevation: float = typer.Option(2.0, "--elevation", help="Sun elevation, deg."),
+    tile: int = typer.Option(384, "--tile", help="Tile side in pixels."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
+) -> None:
+    """One DEM under 6 sun azimuths (0-300 step 60), labelled: the README figure."""
+    from synth.figures import contact_sheet
+
+    source = dem if dem is not None else _dem_arg(None, size, pixel_size, preset, seed)
+    contact_sheet(out, source, elevation_deg=elevation, tile=tile, overwrite=overwrite)
+    typer.echo(f"wrote {out}")
 
 
 def register(app: typer.Typer) -> None:
-    """Add this stage's commands to the root app."""
+    """Add the ``synth`` sub-app to the root app."""
+    app.add_typer(synth_app, name="synth")
