@@ -1,0 +1,151 @@
+"""Match two raster files: read (decimated to the working size), match, write a CSV of
+full-resolution correspondences and optionally a match picture.
+
+CSV columns ``x0,y0,x1,y1,confidence``: (x, y) pixels of the full-resolution files, (0, 0) the
+centre of the top-left pixel, x = column.
+
+Band choice: a single-band file uses band 1; a multi-band file needs ``band`` (1-based), except an
+RGB / RGBA image (e.g. a colour PNG), which is converted to luminance (0.299 R + 0.587 G + 0.114 B).
+Nodata (the file's nodata value or mask) is passed to the matcher as invalid pixels.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nacmosaic.atomic import atomic_output, check_output_path
+from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
+from nacmosaic.match.base import Matches, get_matcher
+
+log = logging.getLogger(__name__)
+
+_LUMA = (0.299, 0.587, 0.114)
+
+
+@dataclass(frozen=True)
+class RasterImage:
+    """One band read from a raster, possibly decimated. ``scale = (sx, sy)`` = full size / read
+    size, so full-resolution points are ``(p + 0.5) * scale - 0.5``. ``mask``: True = valid."""
+
+    path: Path
+    data: np.ndarray
+    mask: np.ndarray
+    full_shape: tuple[int, int]
+    scale: tuple[float, float]
+
+
+def _band_choice(ds, path: Path, band: int | None) -> list[int]:
+    if band is not None:
+        if not 1 <= band <= ds.count:
+            raise InputError(f"{path}: --band {band} does not exist (the file has {ds.count} band(s))")
+        return [band]
+    if ds.count == 1:
+        return [1]
+    interp = [ci.name.lower() for ci in ds.colorinterp]
+    if ds.count in (3, 4) and interp[:3] == ["red", "green", "blue"]:
+        return [1, 2, 3]
+    raise InputError(f"{path}: has {ds.count} bands; choose one with --band N (1-{ds.count})")
+
+
+def read_raster(path: str | os.PathLike, band: int | None = None, max_size: int | None = None) -> RasterImage:
+    """Read one band of any raster rasterio opens (GeoTIFF, PNG, ISIS3, PDS...), as float64 when the
+    luminance of RGB is taken, otherwise in the file's dtype.
+
+    ``max_size``: when the longest side exceeds it, read decimated (GDAL average resampling) so the
+    longest side is about ``max_size``; a full NAC frame is never read whole.
+    """
+    import rasterio
+    from rasterio.enums import Resampling
+    from rasterio.errors import RasterioIOError
+
+    p = Path(path)
+    if not p.exists():
+        raise RasterReadError(f"{p}: file not found")
+    try:
+        with rasterio.open(p) as ds:
+            bands = _band_choice(ds, p, band)
+            h, w = ds.height, ds.width
+            out_h, out_w = h, w
+            if max_size is not None and max(h, w) > max_size:
+                f = max_size / max(h, w)
+                out_h, out_w = max(1, round(h * f)), max(1, round(w * f))
+            kwargs = {}
+            if (out_h, out_w) != (h, w):
+                kwargs = {"out_shape": (len(bands), out_h, out_w), "resampling": Resampling.average}
+            data = ds.read(bands, masked=True, **kwargs)
+    except RasterioIOError as err:
+        if "not recognized as" in str(err) or "not a supported file format" in str(err):
+            raise UnsupportedFormatError(f"{p}: not a raster format rasterio/GDAL reads") from None
+        raise RasterReadError(f"{p}: cannot read raster ({str(err).splitlines()[0]})") from None
+    valid = ~np.ma.getmaskarray(data).any(axis=0)
+    values = np.ma.getdata(data)
+    if len(bands) == 3:
+        image = np.tensordot(np.asarray(_LUMA), values.astype(np.float64), axes=1)
+    else:
+        image = values[0]
+    if not valid.any():
+        raise RasterReadError(f"{p}: band {bands[0]} holds only nodata")
+    return RasterImage(p, image, valid, (h, w), (w / out_w, h / out_h))
+
+
+def write_matches_csv(path: str | os.PathLike, matches: Matches) -> None:
+    """Write ``x0,y0,x1,y1,confidence`` rows atomically (3 decimals for pixels, 4 for confidence)."""
+    rows = np.column_stack([matches.points0, matches.points1, matches.confidence])
+    with atomic_output(path, suffix=".csv") as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write("x0,y0,x1,y1,confidence\n")
+            for r in rows:
+                fh.write(f"{r[0]:.3f},{r[1]:.3f},{r[2]:.3f},{r[3]:.3f},{r[4]:.4f}\n")
+
+
+def read_matches_csv(path: str | os.PathLike) -> Matches:
+    """Read a CSV written by :func:`write_matches_csv`."""
+    p = Path(path)
+    try:
+        rows = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+    except (OSError, ValueError) as err:
+        raise InputError(f"{p}: not a matches CSV ({err})") from None
+    if rows.size == 0:
+        return Matches.empty()
+    if rows.shape[1] != 5:
+        raise InputError(f"{p}: expected 5 columns x0,y0,x1,y1,confidence, got {rows.shape[1]}")
+    return Matches(rows[:, :2], rows[:, 2:4], rows[:, 4])
+
+
+def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str | os.PathLike,
+                matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
+                band: int | None = None, plot: str | os.PathLike | None = None,
+                overwrite: bool = False, threshold: float | None = None) -> Matches:
+    """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
+    :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
+    ``model`` overrides the LoFTR model path. Images larger than ``max_size`` are read decimated."""
+    inputs = [path0, path1]
+    out = check_output_path(out_csv, inputs, overwrite)
+    plot_out = check_output_path(plot, inputs + [out_csv], overwrite) if plot is not None else None
+    if max_size < 8:
+        raise InputError(f"--max-size {max_size} must be at least 8 pixels")
+    options = {"max_size": max_size}
+    if model is not None:
+        if matcher not in ("loftr",) and not matcher.startswith("onnx:"):
+            raise InputError(f"--model applies to --matcher loftr, not {matcher!r}")
+        options["model_path"] = str(model)
+    if threshold is not None:
+        options["threshold"] = threshold
+    m = get_matcher(matcher, **options)  # model errors before any reading
+    a = read_raster(path0, band, max_size)
+    b = read_raster(path1, band, max_size)
+    result = m.match(a.data, b.data, a.mask, b.mask)
+    full = result.scaled(a.scale, b.scale)
+    write_matches_csv(out, full)
+    log.info("%d matches -> %s", len(full), out)
+    if plot_out is not None:
+        from nacmosaic.match.plot import write_match_plot
+
+        write_match_plot(plot_out, a.data, b.data, result,
+                         title=f"{Path(path0).name} - {Path(path1).name}: {len(full)} matches ({matcher})")
+    return full

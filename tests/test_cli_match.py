@@ -1,0 +1,178 @@
+"""``nacmosaic match`` / ``eval`` / ``explain`` through typer's CliRunner on files written in tmp_path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import rasterio
+from affine import Affine
+from typer.testing import CliRunner
+
+from nacmosaic.cli import app
+from nacmosaic.match.files import read_matches_csv, read_raster
+from test_match import SHIFT, build_patch_model, shifted_pair
+
+runner = CliRunner()
+
+
+def write_tif(path: Path, array: np.ndarray, nodata=None) -> Path:
+    arr = array if array.ndim == 3 else array[None]
+    with rasterio.open(path, "w", driver="GTiff", width=arr.shape[2], height=arr.shape[1], count=arr.shape[0],
+                       dtype=arr.dtype, transform=Affine(2.0, 0, 1000.0, 0, -2.0, 5000.0), nodata=nodata) as ds:
+        ds.write(arr)
+    return path
+
+
+@pytest.fixture(scope="module")
+def patch_model(tmp_path_factory) -> Path:
+    return build_patch_model(tmp_path_factory.mktemp("model"))
+
+
+@pytest.fixture()
+def upsampled_pair(tmp_path):
+    """A 2x-upsampled 16-bit pair: full-resolution shift = 2 * SHIFT."""
+    im0, im1 = shifted_pair()
+    up = [cv2.resize(im, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR) for im in (im0, im1)]
+    return [write_tif(tmp_path / f"frame{k}.tif", (u * 3000 + 100).astype(np.uint16)) for k, u in enumerate(up)]
+
+
+def run(*args):
+    """(result, lines): the printed lines, or for a failure the one-line error the CLI reports
+    (the library error's message when the runner caught it before printing)."""
+    result = runner.invoke(app, [str(a) for a in args])
+    text = result.output.strip()
+    if result.exit_code != 0 and result.exception is not None and not isinstance(result.exception, SystemExit):
+        import click
+
+        from nacmosaic.errors import NacMosaicError
+
+        assert isinstance(result.exception, (NacMosaicError, click.ClickException)), repr(result.exception)
+        text = str(result.exception.message if hasattr(result.exception, "message") else result.exception)
+    return result, text.splitlines()
+
+
+def test_match_writes_full_resolution_csv(patch_model, upsampled_pair, tmp_path):
+    a, b = upsampled_pair
+    out, plot = tmp_path / "m.csv", tmp_path / "pair.png"
+    result, _ = run("match", a, b, "-o", out, "--model", patch_model, "--max-size", 192, "--plot", plot)
+    assert result.exit_code == 0, result.output
+    assert out.read_text().splitlines()[0] == "x0,y0,x1,y1,confidence"
+    m = read_matches_csv(out)
+    assert len(m) > 100
+    err = np.linalg.norm(m.points1 - m.points0 - 2 * np.asarray(SHIFT), axis=1)
+    assert np.mean(err < 1.0) > 0.9
+    # the file is 384 px wide, read decimated to 192: working cell 8c is full-resolution 16c + 0.5
+    assert np.allclose((m.points0 - 0.5) % 16, 0.0)
+    picture = cv2.imread(str(plot))
+    assert picture is not None and picture.shape[1] > 2 * 192
+    # outputs are never overwritten silently
+    result, lines = run("match", a, b, "-o", out, "--model", patch_model)
+    assert result.exit_code == 1 and "already exists" in lines[-1] and len(lines) == 1
+
+
+def test_match_sift_on_png(tmp_path):
+    im0, im1 = shifted_pair(240, 320)
+    paths = []
+    for k, im in enumerate((im0, im1)):
+        p = tmp_path / f"f{k}.png"
+        cv2.imwrite(str(p), np.round(im * 255).astype(np.uint8))
+        paths.append(p)
+    out = tmp_path / "sift.csv"
+    result, _ = run("match", *paths, "-o", out, "--matcher", "sift")
+    assert result.exit_code == 0, result.output
+    m = read_matches_csv(out)
+    assert len(m) > 20
+    assert np.mean(np.linalg.norm(m.points1 - m.points0 - np.asarray(SHIFT), axis=1) < 1.0) > 0.9
+
+
+def test_band_choice_and_errors(patch_model, tmp_path):
+    im0, _ = shifted_pair()
+    three = write_tif(tmp_path / "multi.tif", np.stack([(im0 * 1000).astype(np.uint16)] * 3))
+    one = write_tif(tmp_path / "one.tif", (im0 * 1000).astype(np.uint16))
+    result, lines = run("match", three, one, "-o", tmp_path / "x.csv", "--matcher", "sift")
+    assert result.exit_code == 1 and "has 3 bands; choose one with --band" in lines[-1] and len(lines) == 1
+    result, lines = run("match", three, one, "-o", tmp_path / "x.csv", "--matcher", "sift", "--band", 3)
+    assert result.exit_code == 1 and "--band 3 does not exist (the file has 1 band(s))" in lines[-1]
+    result, _ = run("match", three, one, "-o", tmp_path / "x.csv", "--matcher", "sift", "--band", 1)
+    assert result.exit_code == 0, result.output
+    tiny = write_tif(tmp_path / "tiny.tif", np.ones((5, 40), np.uint8))
+    result, lines = run("match", one, tiny, "-o", tmp_path / "y.csv", "--model", patch_model)
+    assert result.exit_code == 1 and "smaller than the model's stride" in lines[-1] and len(lines) == 1
+    junk = tmp_path / "junk.tif"
+    junk.write_bytes(b"definitely not a raster")
+    result, lines = run("match", junk, one, "-o", tmp_path / "z.csv", "--matcher", "sift")
+    # (GDAL may log its own complaint before the error line)
+    assert result.exit_code == 1 and "junk.tif: not a raster format" in lines[-1]
+    bad_model = tmp_path / "bad.json"
+    bad_model.write_text('{"coarse": {"file": "nope.onnx", "sha256": "00"}, "fine": {"file": "nope2.onnx"}}')
+    result, lines = run("match", one, one, "-o", tmp_path / "w.csv", "--model", bad_model)
+    assert result.exit_code == 1 and "model file is missing" in lines[-1] and len(lines) == 1
+
+
+def test_nodata_becomes_mask(tmp_path):
+    arr = np.arange(64 * 80, dtype=np.float32).reshape(64, 80)
+    arr[:, :10] = -9999
+    img = read_raster(write_tif(tmp_path / "nd.tif", arr, nodata=-9999), max_size=40)
+    assert img.data.shape == (32, 40) and img.scale == (2.0, 2.0)
+    assert not img.mask[:, :5].any() and img.mask[:, 6:].all()
+
+
+def test_eval_cli_reports_sift(tmp_path):
+    pytest.importorskip("torch")
+    from test_eval import write_tiny_dataset
+
+    data = write_tiny_dataset(tmp_path / "seen")
+    result, _ = run("eval", "--data", data, "--matcher", "sift", "-o", tmp_path / "rep")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "rep" / "cells.csv").is_file() and (tmp_path / "rep" / "heatmap_seen.png").is_file()
+    result, lines = run("eval", "--data", data, "--matcher", "nope", "-o", tmp_path / "rep2")
+    assert result.exit_code == 1 and "unknown matcher 'nope'" in lines[-1]
+
+
+def test_explain_attention_is_exact_linear_attention(tmp_path, patch_model):
+    torch = pytest.importorskip("torch")
+    from training.checkpoint import save_checkpoint
+    from training.explain import last_cross_layer, linear_attention_weights
+    from training.model import build_model
+
+    torch.manual_seed(0)
+    model = build_model("tiny").eval()
+    layer = model.loftr_coarse.layers[last_cross_layer(model)]
+    x, src = torch.randn(1, 12, 32), torch.randn(1, 20, 32)
+    w = linear_attention_weights(layer, x, src, query=5)                       # (S, H)
+    h, d = layer.nhead, layer.dim
+    q = layer.q_proj(x).unflatten(-1, (h, d))
+    k = layer.k_proj(src).unflatten(-1, (h, d))
+    v = layer.v_proj(src).unflatten(-1, (h, d))
+    message = layer.attention(q, k, v)[0, 5]                                   # (H, D): kornia's own result
+    assert torch.allclose(torch.einsum("sh,shd->hd", w, v[0]), message, atol=1e-5)
+    assert torch.allclose(w.sum(0), torch.ones(h))
+
+    a, b = (write_tif(tmp_path / f"e{k}.tif", (im * 255).astype(np.uint8)) for k, im in enumerate(shifted_pair()))
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, model)
+    out = tmp_path / "attn.png"
+    result, _ = run("explain", a, b, "--point", "80,64", "-o", out, "--checkpoint", ckpt, "--top", 10)
+    assert result.exit_code == 0, result.output
+    assert cv2.imread(str(out)) is not None
+    # without a checkpoint: the exported model's confidence row
+    result, _ = run("explain", a, b, "--point", "80,64", "-o", tmp_path / "conf.png", "--model", patch_model)
+    assert result.exit_code == 0, result.output
+    result, lines = run("explain", a, b, "--point", "900,64", "-o", tmp_path / "x.png", "--model", patch_model)
+    assert result.exit_code == 1 and "lies outside e0.tif" in lines[-1]
+    result, lines = run("explain", a, b, "--point", "80;64", "-o", tmp_path / "x.png", "--model", patch_model)
+    assert result.exit_code == 1 and "expected X,Y" in lines[-1]
+
+
+def test_explain_query_on_patch_model_points_at_truth(tmp_path, patch_model):
+    pytest.importorskip("torch")
+    from training.explain import explain
+
+    a, b = (write_tif(tmp_path / f"q{k}.tif", (im * 255).astype(np.uint8)) for k, im in enumerate(shifted_pair()))
+    res = explain(a, b, (80.0, 64.0), tmp_path / "q.png", model_path=patch_model, top=5)
+    assert res["query_working_xy"] == (80, 64)
+    # the strongest confidence for the cell at (80, 64) is the cell nearest (90, 58): (88, 56)
+    assert np.allclose(res["top_locations"][0], (88, 56))

@@ -1,0 +1,282 @@
+"""ONNX LoFTR matcher and SIFT: known-translation round trips, selection rules, bad models.
+
+The ONNX round trip uses a small hand-designed LoFTR-shaped network (normalised image patches as
+coarse and fine features, dual-softmax coarse matching, 5 x 5 fine expectation), exported with
+torch's ONNX exporter and described by a manifest exactly like a trained model. It has no learned
+weights, so a translation it recovers tests the app-side glue: resizing, coarse selection, fine
+windows and the pixel-centre bookkeeping.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from nacmosaic.errors import InputError, ModelError
+from nacmosaic.match.base import get_matcher
+from nacmosaic.match.loftr import LoftrOnnxMatcher, prepare_pair, select_coarse_matches, working_size
+from nacmosaic.models import find_manifest, read_manifest, sha256_file, write_manifest
+
+SHIFT = (10.0, -6.0)  # image1 = image0 content moved by (+10, -6) px: x1 = x0 + 10, y1 = y0 - 6
+
+
+def texture(h: int, w: int, seed: int = 0, sigma: float = 3.0) -> np.ndarray:
+    """Smooth random float32 texture in [0, 1] (any dtype goes into the matchers)."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), sigma)
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def shifted_pair(h: int = 160, w: int = 192, shift=SHIFT, seed: int = 0, pad: int = 40):
+    """(image0, image1) crops of one texture with image1(x + dx, y + dy) = image0(x, y)."""
+    big = texture(h + 2 * pad, w + 2 * pad, seed)
+    dx, dy = int(shift[0]), int(shift[1])
+    im0 = big[pad:pad + h, pad:pad + w]
+    im1 = big[pad - dy:pad - dy + h, pad - dx:pad - dx + w]
+    return im0, im1
+
+
+def build_patch_model(folder: Path, name: str = "patch") -> Path:
+    """Export the patch-correlation network as coarse + fine ONNX graphs plus manifest; returns the
+    manifest path. Coarse cell (c, r) is centred on pixel (8c, 8r), fine cell (u, v) on (2u, 2v)."""
+    import torch
+    import torch.nn.functional as F
+
+    def normalise(d):
+        d = d - d.mean(dim=1, keepdim=True)
+        return d / (d.norm(dim=1, keepdim=True) + 1e-6)
+
+    class Coarse(torch.nn.Module):
+        def forward(self, image0, image1):
+            h, w = image0.shape[2], image0.shape[3]
+            feats = []
+            for im in (image0, image1):
+                c = normalise(F.unfold(F.pad(im, (15, 15, 15, 15)), 31, stride=8))    # (1, 961, L)
+                f = normalise(F.unfold(F.pad(im, (3, 3, 3, 3)), 7, stride=2))        # (1, 49, H/2*W/2)
+                feats.append((c, f.reshape(1, 49, h // 2, w // 2)))
+            sim = torch.einsum("bcl,bcs->bls", feats[0][0], feats[1][0]) / 0.02
+            conf = F.softmax(sim, 1) * F.softmax(sim, 2)
+            return conf, feats[0][1], feats[1][1]
+
+    class Fine(torch.nn.Module):
+        def forward(self, feat_f0, feat_f1, b_ids, i_ids, j_ids):
+            wc = feat_f0.shape[3] // 4
+            c = feat_f0.shape[1]
+            table0 = feat_f0[0].reshape(c, -1)
+            centre0 = table0[:, (i_ids // wc) * 4 * feat_f0.shape[3] + (i_ids % wc) * 4].t()      # (M, C)
+            padded = F.pad(feat_f1, (2, 2, 2, 2))
+            wp = padded.shape[3]
+            offs = torch.arange(5, dtype=j_ids.dtype)
+            rows = ((j_ids // wc) * 4)[:, None] + offs
+            cols = ((j_ids % wc) * 4)[:, None] + offs
+            flat = (rows[:, :, None] * wp + cols[:, None, :]).reshape(-1)
+            win = padded[0].reshape(c, -1)[:, flat].t().reshape(-1, 25, c)               # (M, 25, C)
+            heat = F.softmax(torch.einsum("mc,mrc->mr", centre0, win) / 0.01, dim=1)
+            g = torch.linspace(-1.0, 1.0, 5)
+            grid = torch.stack([g.repeat(5), g.repeat_interleave(5)], -1)
+            mean = heat @ grid
+            std = torch.sqrt(torch.clamp(heat @ grid ** 2 - mean ** 2, min=1e-10)).sum(-1, keepdim=True)
+            return torch.cat([mean, std], -1)
+
+    folder.mkdir(parents=True, exist_ok=True)
+    img = torch.rand(1, 1, 64, 80)
+    coarse_path, fine_path = folder / f"{name}.coarse.onnx", folder / f"{name}.fine.onnx"
+    torch.onnx.export(Coarse(), (img, img), str(coarse_path), input_names=["image0", "image1"],
+                      output_names=["conf", "feat_f0", "feat_f1"], dynamo=False,
+                      dynamic_axes={"image0": {2: "h", 3: "w"}, "image1": {2: "h", 3: "w"}})
+    ff = torch.rand(1, 49, 32, 40)
+    ids = torch.tensor([11, 12, 13], dtype=torch.int64)
+    torch.onnx.export(Fine(), (ff, ff, ids * 0, ids, ids), str(fine_path),
+                      input_names=["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"], output_names=["expec_f"],
+                      dynamo=False, dynamic_axes={"feat_f0": {2: "hf", 3: "wf"}, "feat_f1": {2: "hf", 3: "wf"},
+                                                  "b_ids": {0: "m"}, "i_ids": {0: "m"}, "j_ids": {0: "m"},
+                                                  "expec_f": {0: "m"}})
+    manifest = folder / f"{name}.json"
+    write_manifest(manifest, coarse_path, fine_path, name=name, coarse_stride=8, fine_stride=2,
+                   fine_window=5, coarse_offset=0.0, threshold=0.2, border_rm=1)
+    return manifest
+
+
+@pytest.fixture(scope="module")
+def patch_model(tmp_path_factory) -> Path:
+    return build_patch_model(tmp_path_factory.mktemp("model"))
+
+
+def assert_recovers_shift(m, shift, tol: float, min_matches: int, min_fraction: float = 0.9):
+    assert len(m) >= min_matches, f"only {len(m)} matches"
+    err = np.linalg.norm(m.points1 - m.points0 - np.asarray(shift), axis=1)
+    assert np.mean(err < tol) >= min_fraction, f"median error {np.median(err):.2f} px"
+
+
+def test_sift_recovers_translation():
+    im0, im1 = shifted_pair(240, 320)
+    m = get_matcher("sift").match((im0 * 4000).astype(np.uint16), (im1 * 4000).astype(np.uint16))
+    assert_recovers_shift(m, SHIFT, tol=1.0, min_matches=20)
+
+
+def test_onnx_recovers_translation(patch_model):
+    im0, im1 = shifted_pair()
+    m = get_matcher(f"onnx:{patch_model}").match(im0, im1)
+    assert_recovers_shift(m, SHIFT, tol=0.5, min_matches=100)
+    # image0 points lie on the coarse grid (pixel-centre convention: cell (c, r) -> (8c, 8r))
+    assert np.allclose(m.points0 % 8, 0)
+    assert np.all(m.confidence > 0.2) and np.all(m.confidence <= 1.0)
+
+
+def test_onnx_maps_back_to_full_resolution(patch_model):
+    im0, im1 = shifted_pair()
+    up0 = cv2.resize(im0, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
+    up1 = cv2.resize(im1, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
+    m = LoftrOnnxMatcher(patch_model, max_size=192).match(up0, up1)  # working size = half the input
+    assert m.info["working_shape"] == (160, 192)
+    assert_recovers_shift(m, (2 * SHIFT[0], 2 * SHIFT[1]), tol=1.0, min_matches=100)
+    # working point 8c maps to (8c + 0.5) * 2 - 0.5 in the input grid
+    assert np.allclose(((m.points0 + 0.5) / 2 - 0.5) % 8, 0.0)
+
+
+def test_onnx_masks_and_unequal_sizes(patch_model):
+    im0, im1 = shifted_pair()
+    mask0 = np.ones(im0.shape, bool)
+    mask0[:, :96] = False
+    m = LoftrOnnxMatcher(patch_model).match(im0, im1[:120, :176], mask0=mask0)
+    assert len(m) > 20
+    assert np.all(m.points0[:, 0] >= 96)
+    assert np.all(m.points1[:, 0] < 176) and np.all(m.points1[:, 1] < 120)
+    # image0 points whose true position lies well inside the cropped image1 must be right
+    gt = m.points0 + np.asarray(SHIFT)
+    inside = (gt[:, 0] >= 16) & (gt[:, 0] < 176 - 16) & (gt[:, 1] >= 16) & (gt[:, 1] < 120 - 16)
+    assert_recovers_shift(m.subset(inside), SHIFT, tol=0.5, min_matches=20)
+
+
+def test_select_coarse_matches_rules():
+    grid = (4, 5)
+    conf = np.zeros((20, 20))
+    conf[6, 7] = 0.9     # mutual, inside -> kept
+    conf[7, 8] = 0.5
+    conf[12, 8] = 0.6    # column 8's maximum is row 12: row 7 is not mutual
+    conf[11, 11] = 0.1   # below threshold
+    conf[0, 1] = 0.95    # on the border
+    i, j, c = select_coarse_matches(conf, grid, grid, threshold=0.2, border_rm=1)
+    assert i.tolist() == [6, 12] and j.tolist() == [7, 8] and np.allclose(c, [0.9, 0.6])
+    # an extent of 3 rows puts row 2 (cells 10-14) on the border
+    i, j, _ = select_coarse_matches(conf, grid, grid, 0.2, 1, extent0=(3, 5))
+    assert i.tolist() == [6]
+
+
+def test_working_size_and_prepare():
+    assert working_size(480, 640, 1024) == (480, 640)
+    assert working_size(2000, 3000, 1024) == (680, 1024)
+    assert working_size(101, 77, 1024) == (96, 72)
+    with pytest.raises(InputError, match="smaller than the model's stride"):
+        working_size(5, 100, 1024)
+    pair = prepare_pair(np.zeros((64, 80), np.uint16), np.ones((40, 48), np.float32))
+    assert pair.tensor0.shape == pair.tensor1.shape == (1, 1, 64, 80)
+    assert pair.extent1 == (5, 6) and pair.grid == (8, 10)
+    assert not pair.valid1[40:].any() and pair.valid1[:40, :48].all()
+
+
+def test_image_smaller_than_stride(patch_model):
+    matcher = LoftrOnnxMatcher(patch_model)
+    with pytest.raises(InputError, match="image1.*smaller than the model's stride"):
+        matcher.match(texture(64, 64), texture(6, 64))
+    with pytest.raises(InputError, match="single-band"):
+        matcher.match(np.zeros((3, 64, 64)), texture(64, 64))
+
+
+def test_checksum_mismatch_and_corrupt_model(patch_model, tmp_path):
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    manifest = json.loads(patch_model.read_text())
+    for role in ("coarse", "fine"):
+        (folder / manifest[role]["file"]).write_bytes((patch_model.parent / manifest[role]["file"]).read_bytes())
+    # tamper with one byte of the fine graph: the checksum catches it before ONNX Runtime loads it
+    fine = folder / manifest["fine"]["file"]
+    data = bytearray(fine.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    fine.write_bytes(bytes(data))
+    (folder / "patch.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="sha256 mismatch") as err:
+        LoftrOnnxMatcher(folder / "patch.json")
+    assert "\n" not in str(err.value)
+    # a garbage graph whose checksum is recorded still fails with a one-line ModelError
+    fine.write_bytes(b"not an onnx graph")
+    manifest["fine"]["sha256"] = sha256_file(fine)
+    (folder / "patch.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="not a loadable ONNX graph") as err:
+        LoftrOnnxMatcher(folder / "patch.json")
+    assert "\n" not in str(err.value)
+    (folder / "patch.json").write_text("{not json")
+    with pytest.raises(ModelError, match="not a readable model manifest"):
+        LoftrOnnxMatcher(folder / "patch.json")
+
+
+def test_manifest_lookup(patch_model, tmp_path):
+    coarse = patch_model.parent / "patch.coarse.onnx"
+    assert find_manifest(coarse) == patch_model
+    assert find_manifest(patch_model.parent) == patch_model
+    assert read_manifest(patch_model).border_rm == 1
+    lonely = tmp_path / "lonely.onnx"
+    lonely.write_bytes(b"x")
+    with pytest.raises(ModelError, match="no model manifest"):
+        find_manifest(lonely)
+    with pytest.raises(ModelError, match="not found"):
+        find_manifest(tmp_path / "missing.onnx")
+
+
+def test_missing_bundled_model_is_clear(monkeypatch, tmp_path):
+    import nacmosaic.models as models
+
+    monkeypatch.setattr(models, "MODELS_DIR", tmp_path)
+    with pytest.raises(ModelError, match="no bundled LoFTR model is installed"):
+        get_matcher("loftr")
+
+
+def test_onnx_matches_torch_tiny_model(tmp_path):
+    """Parity: the exported tiny model through ONNX Runtime + numpy glue gives the torch model's own
+    matches (its forward() selection and coordinates) on a sample pair."""
+    torch = pytest.importorskip("torch")
+    from training.checkpoint import save_checkpoint
+    from training.evaluate import TorchLoftrMatcher
+    from training.export import export_onnx
+    from training.model import build_model, coarse_matches
+
+    torch.manual_seed(0)
+    model = build_model("tiny").eval()
+    info = export_onnx(model, tmp_path / "tiny.onnx", height=96, width=128)
+    im0, im1 = shifted_pair(96, 128)
+    pair = prepare_pair(im0, im1)
+    t0, t1 = torch.from_numpy(pair.tensor0), torch.from_numpy(pair.tensor1)
+    onnx_matcher = LoftrOnnxMatcher(info["sidecar"], threshold=0.0)
+    border = model.config["match"]["border_rm"]
+
+    # 1. the numpy selection is the model's selection, on the same confidence matrix
+    with torch.no_grad():
+        conf, _, _ = model.forward_coarse(t0, t1)
+    _, i_ref, j_ref, c_ref = coarse_matches(conf, 12, 16, 0.0, border)
+    i, j, c = select_coarse_matches(conf[0].numpy(), (12, 16), (12, 16), 0.0, border)
+    assert len(i) > 5 and i.tolist() == i_ref.tolist() and j.tolist() == j_ref.tolist()
+    assert np.array_equal(c, c_ref.numpy())
+    # 2. ONNX Runtime computes the same confidences
+    onnx_conf = onnx_matcher.coarse_confidence(pair)
+    assert np.abs(onnx_conf - conf[0].numpy()).max() < 1e-5
+
+    # 3. end to end: the same points as torch forward(), up to near-ties of random weights
+    got = onnx_matcher.match(im0, im1)
+    with torch.no_grad():
+        ref = model(t0, t1, threshold=0.0)
+    ref0, ref1 = ref["points0"].numpy(), ref["points1"].numpy()
+    key = {tuple(p): k for k, p in enumerate(ref0)}
+    common = [(k, key[tuple(p)]) for k, p in enumerate(got.points0) if tuple(p) in key]
+    assert len(common) >= max(len(got), len(ref0)) - 2 and len(common) > 5
+    a, b = np.array(common).T
+    assert np.allclose(got.points1[a], ref1[b], atol=1e-3)
+    assert np.allclose(got.confidence[a], ref["confidence"].numpy()[b], atol=1e-5)
+    # the torch matcher (ckpt:PATH in eval) shares the glue and agrees too
+    save_checkpoint(tmp_path / "tiny.pt", model)
+    torch_matcher = TorchLoftrMatcher.from_checkpoint(tmp_path / "tiny.pt", threshold=0.0)
+    again = torch_matcher.match(im0, im1)
+    assert abs(len(again) - len(got)) <= 2

@@ -1,0 +1,207 @@
+"""Trainer: the tiny config learns, checkpoints round-trip bit-identically, resume continues the
+same run, bad checkpoints and configs give one-line errors."""
+
+import csv
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from nacmosaic.errors import ModelError, OutputError
+from training.checkpoint import load_checkpoint, save_checkpoint
+from training.data import DataConfig, MapPairSource, procedural_maps, validation_pairs
+from training.model import MODEL_CONFIGS, build_model, count_parameters
+from training.train import TrainConfig, lr_factor, train
+
+DCFG = DataConfig(crop=64, dem_shape=(160, 160), train_seeds=(1,), val_seed=2, min_matches=8)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    torch.manual_seed(0)
+    source = MapPairSource([procedural_maps(1, DCFG)], DCFG)
+    val = validation_pairs(MapPairSource([procedural_maps(2, DCFG)], DCFG), 2, seed=0)
+    return source, val
+
+
+class _StopAfter:
+    """Pair source that raises KeyboardInterrupt (Ctrl-C) when batch ``n + 1`` starts."""
+
+    def __init__(self, source, n_pairs):
+        self.source, self.left = source, n_pairs
+
+    def sample(self, rng, **kw):
+        if self.left == 0:
+            raise KeyboardInterrupt
+        self.left -= 1
+        return self.source.sample(rng, **kw)
+
+
+def _cfg(out, steps, **kw):
+    base = dict(model="tiny", steps=steps, batch=4, lr=3e-3, warmup=5, val_every=20, log_every=5, threads=1,
+                ckpt_every=1000, data_config=DCFG)
+    base.update(kw)
+    return TrainConfig(out=str(out), **base)
+
+
+def _losses(run):
+    with open(run / "log.csv") as f:
+        return [float(r["loss"]) for r in csv.DictReader(f)]
+
+
+def _same_weights(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_tiny_loss_falls_and_checkpoint_reloads_bit_identically(tmp_path, pool):
+    source, val = pool
+    run = tmp_path / "run"
+    summary = train(_cfg(run, 40), source=source, val_pairs=val)
+    assert summary["step"] == 40 and not summary["interrupted"]
+    losses = _losses(run)
+    assert len(losses) == 8
+    assert sum(losses[-2:]) / 2 < 0.85 * sum(losses[:2]) / 2, losses
+    model, ck = load_checkpoint(run / "last.pt", expect_config="tiny")
+    assert ck["step"] == 40 and model.config_name == "tiny"
+    save_checkpoint(tmp_path / "again.pt", model, step=40)
+    again, _ = load_checkpoint(tmp_path / "again.pt")
+    assert _same_weights(model, again)
+    im = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(model.forward_coarse(im, im)[0], again.forward_coarse(im, im)[0])
+    with open(run / "val.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [20, 40]
+    assert 0.0 <= float(rows[-1]["ra5_mnn"]) <= 1.0
+
+
+def test_interrupt_and_resume_continue_the_same_run(tmp_path, pool):
+    source, val = pool
+    straight = tmp_path / "straight"
+    train(_cfg(straight, 16, val_every=8), source=source, val_pairs=val)
+    split = tmp_path / "split"
+    first = train(_cfg(split, 16, val_every=8), source=_StopAfter(source, 8 * 4), val_pairs=val)
+    assert first["interrupted"] and first["step"] == 8
+    with pytest.raises(OutputError):
+        train(_cfg(split, 16, val_every=8), source=source, val_pairs=val)
+    second = train(_cfg(split, 16, val_every=8, resume=True), source=source, val_pairs=val)
+    assert second["start_step"] == 8 and second["step"] == 16
+    a, ca = load_checkpoint(straight / "last.pt")
+    b, cb = load_checkpoint(split / "last.pt")
+    assert _same_weights(a, b)
+    for ga, gb in zip(ca["optimizer"]["state"].values(), cb["optimizer"]["state"].values()):
+        assert torch.equal(ga["exp_avg"], gb["exp_avg"])
+
+
+def test_bad_checkpoints_raise_model_error(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ModelError, match="junk.pt"):
+        load_checkpoint(junk)
+    with pytest.raises(ModelError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    tiny = build_model("tiny")
+    save_checkpoint(tmp_path / "tiny.pt", tiny)
+    with pytest.raises(ModelError, match="does not match"):
+        load_checkpoint(tmp_path / "tiny.pt", expect_config="lite")
+    # weights of one config under another config's name
+    payload = torch.load(tmp_path / "tiny.pt", weights_only=True)
+    payload["config"] = MODEL_CONFIGS["lite"]
+    torch.save(payload, tmp_path / "mixed.pt")
+    with pytest.raises(ModelError, match="weights do not match"):
+        load_checkpoint(tmp_path / "mixed.pt")
+
+
+def test_full_config_is_kornia_loftr_and_loads_official_layout(tmp_path):
+    from kornia.feature import LoFTR
+
+    full = build_model("full")
+    reference = LoFTR(pretrained=None)
+    ours = {k: v.shape for k, v in full.state_dict().items()}
+    theirs = {k: v.shape for k, v in reference.state_dict().items()}
+    assert ours == theirs
+    assert 11.0e6 < count_parameters(full) < 12.0e6
+    # an official checkpoint: {"state_dict": {"matcher.<key>": ...}} and no config
+    torch.save({"state_dict": {"matcher." + k: v for k, v in reference.state_dict().items()}}, tmp_path / "o.ckpt")
+    model, _ = load_checkpoint(tmp_path / "o.ckpt")
+    assert model.config_name == "full" and model.coarse_offset == -0.5
+    assert torch.equal(model.state_dict()["backbone.conv1.weight"], reference.state_dict()["backbone.conv1.weight"])
+
+
+def test_lr_schedule():
+    cfg = TrainConfig(out="x", steps=1000, warmup=100, min_lr_ratio=0.1)
+    assert lr_factor(0, cfg) == pytest.approx(0.01)
+    assert lr_factor(99, cfg) == pytest.approx(1.0)
+    assert lr_factor(550, cfg) == pytest.approx(0.55)
+    assert lr_factor(1000, cfg) == pytest.approx(0.1)
+
+
+def test_cli_train_synth(tmp_path):
+    from nacmosaic.cli import app
+
+    out = tmp_path / "cli-run"
+    args = ["train-synth", "--out", str(out), "--config", "tiny", "--steps", "3", "--batch", "2", "--crop", "64",
+            "--dem-size", "160", "--train-seeds", "1", "--val-seed", "2", "--val-pairs", "1", "--val-crop", "64",
+            "--val-every", "3", "--threads", "1"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (out / "last.pt").is_file() and (out / "val.csv").is_file()
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 1 and "--resume" in again.output
+    bad = CliRunner().invoke(app, ["train-synth", "--out", str(tmp_path / "b"), "--config", "huge"])
+    assert bad.exit_code == 1 and "--config" in bad.output
+
+
+def test_map_pairs_follow_their_ground_truth_shift():
+    # same sun on both maps and no augmentation: image1 at p + shift shows image0 at p
+    cfg = DataConfig(crop=64, dem_shape=(160, 160), train_seeds=(1,), val_seed=2, anchor_suns=((90.0, 30.0),),
+                     observation_suns=((90.0, 30.0),), augment=None, swap_prob=0.0, min_matches=1)
+    source = MapPairSource([procedural_maps(3, cfg)], cfg)
+    rng = __import__("numpy").random.default_rng(0)
+    for _ in range(3):
+        p = source.sample(rng)
+        dx, dy = p["shift"]
+        assert abs(dx) <= 0.35 * 64 + 1e-9 and abs(dy) <= 0.35 * 64 + 1e-9
+        import cv2
+        import numpy as np
+        ref = p["image0"][16:48, 16:48]
+
+        def err(ex, ey):   # image1 resampled at p + shift + (ex, ey) against image0 at p
+            m = cv2.getRectSubPix(p["image1"], (32, 32), (31.5 + dx + ex, 31.5 + dy + ey))
+            return float(np.abs(m - ref).mean())
+
+        # the residual is the double bilinear resampling of rough terrain; any half-pixel error in
+        # the shift would move the minimum off (0, 0)
+        assert err(0, 0) < 0.06 * ref.mean()
+        assert err(0, 0) < min(err(0.5, 0), err(-0.5, 0), err(0, 0.5), err(0, -0.5))
+        assert err(0, 0) < 0.8 * min(err(2, 0), err(-2, 0), err(0, 2), err(0, -2))
+        xy1, ok = p["point_map"](np.array([[10.0, 20.0]]))
+        assert ok[0] and np.allclose(xy1, [[10.0 + dx, 20.0 + dy]])
+
+
+def test_dataset_pairs_agree_with_the_dataset_correspondences(tmp_path):
+    import numpy as np
+
+    from synth.pairs import DemSpec, OrthoPairConfig, write_ortho_pairs
+    from training.data import DatasetPairSource
+
+    out = write_ortho_pairs(tmp_path / "ds", DemSpec((192, 192), seed=4), 2,
+                            OrthoPairConfig(window=(96, 80), n_correspondences=32, shadow_opening=0), seed=0)
+    source = DatasetPairSource(out, DataConfig(crop=64, augment=None))
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(4):
+        p = source.sample(rng)
+        pair = source.ds[p["pair_index"]]
+        dx, dy = pair.entry["offset"]
+        (ox0, oy0), (ox1, oy1) = p["origin0"], p["origin1"]
+        assert np.allclose(p["shift"], (ox0 + dx - ox1, oy0 + dy - oy1))
+        corr = pair.correspondences
+        xy1, ok = p["point_map"](corr[:, :2] - (ox0, oy0))
+        expected = corr[:, 2:] - (ox1, oy1)
+        assert np.allclose(xy1, expected)
+        inside = (expected >= -0.5).all(1) & (expected <= 63.5).all(1)
+        assert np.array_equal(ok, inside)
+        checked += int(inside.sum())
+    assert checked > 0

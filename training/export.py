@@ -1,0 +1,153 @@
+"""Export a LoFTR checkpoint to two ONNX graphs plus a JSON sidecar (the model manifest).
+
+``STEM.coarse.onnx``: inputs ``image0``, ``image1`` float32 (1, 1, H, W) in [0, 1] (H, W multiples
+of 8, dynamic) -> ``conf`` (1, L, L), ``feat_f0``, ``feat_f1`` (1, 2 Cf, H/2, W/2).
+``STEM.fine.onnx``: inputs ``feat_f0``, ``feat_f1``, ``b_ids``, ``i_ids``, ``j_ids`` (int64 (M,),
+M dynamic) -> ``expec_f`` (M, 3) = (dx, dy, std) in half-window units.
+``STEM.json``: config, strides, matching threshold and border, sha256 of both graphs, and the
+ONNX-vs-torch difference measured on the tracing sample. Coordinates as in :mod:`training.model`:
+point0 = 8 (col0, row0), point1 = 8 (col1, row1) + 4 (dx, dy), pixel-centre convention.
+
+The whole model does not export as one graph (the match count is data dependent), hence the two
+graphs with the mutual-nearest-neighbour selection done in numpy between them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from nacmosaic.atomic import atomic_output, check_output_path
+from nacmosaic.errors import InputError, ModelError
+from training.checkpoint import load_checkpoint
+from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW, LoFTRMatcher, coarse_matches, config_summary
+
+log = logging.getLogger(__name__)
+
+OPSET = 17
+
+
+class _Coarse(nn.Module):
+    def __init__(self, model: LoFTRMatcher):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image0, image1):
+        return self.model.forward_coarse(image0, image1)
+
+
+class _Fine(nn.Module):
+    def __init__(self, model: LoFTRMatcher):
+        super().__init__()
+        self.model = model
+
+    def forward(self, feat_f0, feat_f1, b_ids, i_ids, j_ids):
+        return self.model.forward_fine(feat_f0, feat_f1, b_ids, i_ids, j_ids)
+
+
+def output_paths(out_path: str | os.PathLike) -> dict[str, Path]:
+    """``model.onnx`` or ``model`` -> model.coarse.onnx, model.fine.onnx, model.json."""
+    p = Path(out_path)
+    stem = p.with_suffix("") if p.suffix.lower() == ".onnx" else p
+    return {"coarse": stem.with_name(stem.name + ".coarse.onnx"), "fine": stem.with_name(stem.name + ".fine.onnx"),
+            "sidecar": stem.with_name(stem.name + ".json")}
+
+
+def _sample(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A textured, translated sample pair, so that the trace sees real matches."""
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(1, 1, height // 4 + 4, width // 4 + 4, generator=g)
+    big = torch.nn.functional.interpolate(base, scale_factor=4, mode="bilinear", align_corners=False)
+    return big[..., :height, :width].contiguous(), big[..., 8:height + 8, 5:width + 5].contiguous()
+
+
+def _export(module: nn.Module, args: tuple, path: Path, input_names, output_names, dynamic_axes) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings about shape arithmetic are expected
+        torch.onnx.export(module, args, str(path), input_names=input_names, output_names=output_names,
+                          dynamic_axes=dynamic_axes, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+
+
+def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path: str | os.PathLike,
+                height: int = 480, width: int = 640, overwrite: bool = False) -> dict[str, Any]:
+    """Export to ``<stem>.coarse.onnx``, ``<stem>.fine.onnx`` and ``<stem>.json`` (see the module
+    docstring). ``height``/``width`` (pixels, multiples of 8) size the tracing sample; the graphs
+    accept other sizes. Returns the sidecar dict plus the three paths."""
+    import onnxruntime as ort
+
+    from nacmosaic.models import sha256_file
+
+    if height % COARSE_STRIDE or width % COARSE_STRIDE or min(height, width) < 4 * COARSE_STRIDE:
+        raise InputError(f"--height/--width {height}x{width}: must be multiples of {COARSE_STRIDE}, at least "
+                         f"{4 * COARSE_STRIDE}")
+    paths = output_paths(out_path)
+    source: dict[str, Any] = {}
+    if isinstance(checkpoint_or_model, LoFTRMatcher):
+        model = checkpoint_or_model
+    else:
+        for p in paths.values():
+            check_output_path(p, [checkpoint_or_model], overwrite)
+        model, data = load_checkpoint(checkpoint_or_model)
+        source = {"checkpoint": Path(checkpoint_or_model).name, "step": int(data.get("step", 0))}
+    for p in paths.values():
+        check_output_path(p, [], overwrite)
+    was_training = model.training
+    model = model.cpu().eval()
+    im0, im1 = _sample(height, width)
+    hc, wc = height // COARSE_STRIDE, width // COARSE_STRIDE
+    try:
+        with torch.no_grad():
+            conf, ff0, ff1 = model.forward_coarse(im0, im1)
+            b, i, j, _ = coarse_matches(conf, hc, wc, 0.0, 0)
+            if b.numel() < 2:
+                raise ModelError("export: the tracing sample produced fewer than 2 coarse matches")
+            expec = model.forward_fine(ff0, ff1, b, i, j)
+        with atomic_output(paths["coarse"]) as tmp:
+            _export(_Coarse(model), (im0, im1), tmp, ["image0", "image1"], ["conf", "feat_f0", "feat_f1"],
+                    {"image0": {2: "height", 3: "width"}, "image1": {2: "height", 3: "width"},
+                     "conf": {1: "cells0", 2: "cells1"}, "feat_f0": {2: "fine_h", 3: "fine_w"},
+                     "feat_f1": {2: "fine_h", 3: "fine_w"}})
+        with atomic_output(paths["fine"]) as tmp:
+            _export(_Fine(model), (ff0, ff1, b, i, j), tmp, ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"],
+                    ["expec_f"], {"feat_f0": {2: "fine_h", 3: "fine_w"}, "feat_f1": {2: "fine_h", 3: "fine_w"},
+                                  "b_ids": {0: "matches"}, "i_ids": {0: "matches"}, "j_ids": {0: "matches"},
+                                  "expec_f": {0: "matches"}})
+    finally:
+        # the exporter switches the module's mode: restore it
+        model.train(was_training)
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    sc = ort.InferenceSession(str(paths["coarse"]), opts, providers=["CPUExecutionProvider"])
+    sf = ort.InferenceSession(str(paths["fine"]), opts, providers=["CPUExecutionProvider"])
+    o_conf, o_f0, o_f1 = sc.run(None, {"image0": im0.numpy(), "image1": im1.numpy()})
+    (o_exp,) = sf.run(None, {"feat_f0": ff0.numpy(), "feat_f1": ff1.numpy(), "b_ids": b.numpy(),
+                             "i_ids": i.numpy(), "j_ids": j.numpy()})
+    diff = {"conf": float(np.abs(o_conf - conf.numpy()).max()), "feat_f": float(np.abs(o_f0 - ff0.numpy()).max()),
+            "expec_f": float(np.abs(o_exp - expec.numpy()).max())}
+    summary = config_summary(model)
+    sidecar = {
+        "format": "nacmosaic-loftr-onnx", "version": 1, "name": model.config_name,
+        "config_name": model.config_name, "config": summary["config"], "parameters": summary["parameters"],
+        "coarse": {"file": paths["coarse"].name, "sha256": sha256_file(paths["coarse"]),
+                   "inputs": ["image0", "image1"], "outputs": ["conf", "feat_f0", "feat_f1"]},
+        "fine": {"file": paths["fine"].name, "sha256": sha256_file(paths["fine"]),
+                 "inputs": ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"], "outputs": ["expec_f"]},
+        "coarse_stride": COARSE_STRIDE, "fine_stride": FINE_STRIDE, "fine_window": FINE_WINDOW,
+        "coarse_offset": float(model.coarse_offset), "threshold": float(model.config["match"]["thr"]),
+        "border_rm": int(model.config["match"]["border_rm"]),
+        "coordinates": "point0 = coarse_stride*(i % w_c, i // w_c); point1 = coarse_stride*(j % w_c, j // w_c) "
+                       "+ (dx, dy)*(fine_window//2)*fine_stride; (x, y) pixels, (0, 0) = centre of top-left pixel",
+        "opset": OPSET, "trace_size": [height, width], "parity_max_abs_diff": diff, "source": source,
+    }
+    with atomic_output(paths["sidecar"]) as tmp:
+        tmp.write_text(json.dumps(sidecar, indent=2) + "\n")
+    log.info("exported %s (parity: %s)", paths["sidecar"], diff)
+    return {**sidecar, "coarse": str(paths["coarse"]), "fine": str(paths["fine"]), "sidecar": str(paths["sidecar"])}

@@ -1,0 +1,407 @@
+"""LoFTR matcher split into an ONNX-friendly coarse stage and fine stage.
+
+Configs (``MODEL_CONFIGS``):
+
+- ``full``: the published LoFTR dimensions, built from kornia's LoFTR modules with the same
+  parameter names, so an official LoFTR checkpoint (``matcher.`` prefix or not) loads unchanged.
+- ``lite``: a thin stride-2/4/8 ResNet-FPN designed for 2 CPU cores (16 channels at 1/2 resolution,
+  32 at 1/4, 96 at 1/8), a 128-wide 4-layer coarse transformer and a 32-wide fine transformer.
+- ``tiny``: the lite architecture at toy widths, for unit tests.
+
+Coordinate convention (what :meth:`LoFTRMatcher.forward` returns and what the ONNX glue must
+mirror): image points are ``(x, y)`` pixels with ``(0, 0)`` the centre of the top-left pixel.
+Every stride-2 convolution has a centred odd kernel, so coarse cell ``(col, row)`` (row-major
+index ``i = row * (W / 8) + col``) sits on pixel ``(8 col, 8 row)`` and fine cell ``(u, v)`` on
+pixel ``(2 u, 2 v)``. The fine window of a coarse cell is the 5 x 5 block of fine cells centred on
+fine cell ``(4 col, 4 row)``; its normalised grid runs from -1 to 1 over 2 fine cells = 4 pixels
+each way. Hence::
+
+    point0 = (8 * col0, 8 * row0) + coarse_offset
+    point1 = (8 * col1 + 4 * dx, 8 * row1 + 4 * dy) + coarse_offset   # (dx, dy) = forward_fine(...)[:, :2]
+
+with ``(col, row) = (i % (W / 8), i // (W / 8))`` for ``i_ids`` in image0 and ``j_ids`` in
+image1; ``4 = FINE_STRIDE * (FINE_WINDOW // 2)``. ``coarse_offset`` (:attr:`LoFTRMatcher.coarse_offset`,
+recorded in the export sidecar) is 0 for weights trained here and -0.5 for official LoFTR weights.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from kornia.feature.loftr.backbone.resnet_fpn import BasicBlock, ResNetFPN_8_2, conv1x1, conv3x3
+from kornia.feature.loftr.loftr_module import FinePreprocess, LocalFeatureTransformer
+from torch import Tensor, nn
+
+from nacmosaic.errors import InputError, ModelError
+
+COARSE_STRIDE = 8
+FINE_STRIDE = 2
+FINE_WINDOW = 5
+#: pixels per unit of the fine offset: FINE_STRIDE * (FINE_WINDOW // 2)
+FINE_OFFSET_SCALE = FINE_STRIDE * (FINE_WINDOW // 2)
+
+_SELF_CROSS_4 = ["self", "cross", "self", "cross"]
+
+MODEL_CONFIGS: dict[str, dict] = {
+    "full": {
+        "backbone": "resnetfpn",
+        "resnetfpn": {"initial_dim": 128, "block_dims": [128, 196, 256]},
+        "coarse": {"d_model": 256, "nhead": 8, "layer_names": ["self", "cross"] * 4,
+                   "attention": "linear", "temp_bug_fix": False},
+        "fine": {"d_model": 128, "nhead": 8, "layer_names": ["self", "cross"], "attention": "linear"},
+        "match": {"thr": 0.2, "border_rm": 2, "temperature": 0.1},
+    },
+    "lite": {
+        "backbone": "lite",
+        "lite": {"dims": [16, 32, 96], "fine_dim": 32},
+        "coarse": {"d_model": 128, "nhead": 8, "layer_names": _SELF_CROSS_4,
+                   "attention": "linear", "temp_bug_fix": True},
+        "fine": {"d_model": 32, "nhead": 4, "layer_names": ["self", "cross"], "attention": "linear"},
+        "match": {"thr": 0.2, "border_rm": 1, "temperature": 0.1},
+    },
+    "tiny": {
+        "backbone": "lite",
+        "lite": {"dims": [8, 16, 32], "fine_dim": 16},
+        "coarse": {"d_model": 32, "nhead": 4, "layer_names": ["self", "cross"],
+                   "attention": "linear", "temp_bug_fix": True},
+        "fine": {"d_model": 16, "nhead": 2, "layer_names": ["self", "cross"], "attention": "linear"},
+        "match": {"thr": 0.2, "border_rm": 1, "temperature": 0.1},
+    },
+}
+
+
+def _upsample2(x: Tensor, like: Tensor) -> Tensor:
+    """Upsample by 2 so that output cell ``k`` reads input position ``k / 2`` exactly (the stride-2
+    grids are nested: cell ``k`` of the finer map sits on the same pixel as ``k / 2`` of the coarser),
+    then crop/pad to the shape of ``like``."""
+    h, w = x.shape[2], x.shape[3]
+    up = F.interpolate(x, size=(2 * h - 1, 2 * w - 1), mode="bilinear", align_corners=True)
+    up = F.pad(up, (0, 1, 0, 1), mode="replicate")
+    return up[..., : like.shape[2], : like.shape[3]]
+
+
+class LiteFPN(nn.Module):
+    """Thin ResNet-FPN with outputs at 1/8 (coarse, ``d_coarse`` channels) and 1/2 (fine,
+    ``fine_dim`` channels). Most pixels are at 1/2 resolution, so that stage is kept very narrow."""
+
+    def __init__(self, dims: list[int], fine_dim: int, d_coarse: int) -> None:
+        super().__init__()
+        c2, c4, c8 = dims
+        self.stem = nn.Sequential(nn.Conv2d(1, c2, 5, stride=2, padding=2, bias=False),
+                                  nn.BatchNorm2d(c2), nn.ReLU(inplace=True))
+        self.layer1 = BasicBlock(c2, c2, stride=1)                                        # 1/2
+        self.layer2 = nn.Sequential(BasicBlock(c2, c4, stride=2), BasicBlock(c4, c4))     # 1/4
+        self.layer3 = nn.Sequential(BasicBlock(c4, c8, stride=2), BasicBlock(c8, c8))     # 1/8
+        self.out8 = conv1x1(c8, d_coarse)
+        self.lat4 = conv1x1(c4, c4)
+        self.top4 = conv1x1(c8, c4)
+        self.smooth4 = nn.Sequential(conv3x3(c4, c4), nn.BatchNorm2d(c4), nn.LeakyReLU(), conv3x3(c4, c4))
+        self.lat2 = conv1x1(c2, fine_dim)
+        self.top2 = conv1x1(c4, fine_dim)
+        # one 3x3 conv at 1/2 resolution: a second one would cost as much as the whole 1/8 stage
+        self.smooth2 = nn.Sequential(nn.BatchNorm2d(fine_dim), nn.LeakyReLU(), conv3x3(fine_dim, fine_dim))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.constant_(m.weight, 1)
+                nn.init.constant_(m.bias, 0)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        """(B, 1, H, W) -> [coarse (B, d_coarse, H/8, W/8), fine (B, fine_dim, H/2, W/2)]."""
+        x1 = self.layer1(self.stem(x))
+        x2 = self.layer2(x1)
+        x3 = self.layer3(x2)
+        c8 = self.out8(x3)
+        f4 = self.smooth4(self.lat4(x2) + _upsample2(self.top4(x3), x2))
+        f2 = self.smooth2(self.lat2(x1) + _upsample2(self.top2(f4), x1))
+        return [c8, f2]
+
+
+class LinearAttention(nn.Module):
+    """Linear attention (elu + 1 feature map) as in LoFTR, written with shape-generic einsums so the
+    traced ONNX graph accepts any sequence length. Same function as kornia's; no parameters.
+
+    queries (N, L, H, D), keys/values (N, S, H, D) -> (N, L, H, D)."""
+
+    def __init__(self, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, queries: Tensor, keys: Tensor, values: Tensor, q_mask: Tensor | None = None,
+                kv_mask: Tensor | None = None) -> Tensor:
+        q = F.elu(queries) + 1.0
+        k = F.elu(keys) + 1.0
+        if q_mask is not None:
+            q = q * q_mask[:, :, None, None]
+        if kv_mask is not None:
+            k = k * kv_mask[:, :, None, None]
+            values = values * kv_mask[:, :, None, None]
+        s = values.shape[1]
+        kv = torch.einsum("nshd,nshv->nhdv", k, values / s)
+        z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, k.sum(dim=1)) + self.eps)
+        return torch.einsum("nlhd,nhdv->nlhv", q, kv) * z[..., None] * s
+
+
+class SinePositionEncoding(nn.Module):
+    """LoFTR's 2-D sine positional encoding, computed for the feature map's size at run time
+    instead of sliced from a 256 x 256 table, so the ONNX graph carries no table (32 MB at
+    d_model 128) and accepts any size. Same values as kornia's ``PositionEncodingSine``, including
+    its ``temp_bug_fix=False`` frequencies that the official weights use; positions are 1-based.
+
+    (B, C, H, W) -> (B, C, H, W) with the encoding added.
+    """
+
+    def __init__(self, d_model: int, temp_bug_fix: bool = True) -> None:
+        super().__init__()
+        if d_model % 4:
+            raise ModelError(f"model config: coarse.d_model {d_model} must be a multiple of 4")
+        self.d_model = d_model
+        self.temp_bug_fix = temp_bug_fix
+        if temp_bug_fix:
+            self.rate = -math.log(10000.0) / (d_model // 2)
+        else:  # the reference implementation's operator precedence, kept for its weights
+            self.rate = (-math.log(10000.0) / d_model) // 2
+
+    def encoding(self, h: int | Tensor, w: int | Tensor, like: Tensor) -> Tensor:
+        """(1, C, h, w) encoding in the dtype and device of ``like``."""
+        div = torch.exp(torch.arange(0, self.d_model // 2, 2, device=like.device, dtype=torch.float32) * self.rate)
+        x = torch.arange(w, device=like.device, dtype=torch.float32) + 1.0
+        y = torch.arange(h, device=like.device, dtype=torch.float32) + 1.0
+        ax = x[None, :] * div[:, None]                                   # (C/4, w)
+        ay = y[None, :] * div[:, None]                                   # (C/4, h)
+        n = div.shape[0]
+        sx, cx = torch.sin(ax)[:, None, :].expand(n, y.shape[0], x.shape[0]), \
+            torch.cos(ax)[:, None, :].expand(n, y.shape[0], x.shape[0])
+        sy, cy = torch.sin(ay)[:, :, None].expand(n, y.shape[0], x.shape[0]), \
+            torch.cos(ay)[:, :, None].expand(n, y.shape[0], x.shape[0])
+        pe = torch.stack([sx, cx, sy, cy], dim=1).reshape(1, 4 * n, y.shape[0], x.shape[0])
+        return pe.to(like.dtype)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.encoding(x.shape[2], x.shape[3], x)
+
+
+def _use_traceable_attention(transformer: nn.Module) -> None:
+    for layer in transformer.layers:
+        layer.attention = LinearAttention()
+
+
+def _kornia_fine_cfg(config: dict) -> dict:
+    return {"fine_concat_coarse_feat": True, "fine_window_size": FINE_WINDOW,
+            "coarse": {"d_model": config["coarse"]["d_model"]},
+            "fine": {"d_model": config["fine"]["d_model"]}}
+
+
+def validate_config(config: dict) -> None:
+    """Raise :class:`ModelError` when a config dict lacks a key or has inconsistent widths."""
+    try:
+        for part in ("coarse", "fine"):
+            d, h = config[part]["d_model"], config[part]["nhead"]
+            if d % h:
+                raise ModelError(f"model config: {part}.d_model {d} is not divisible by nhead {h}")
+            if not config[part]["layer_names"] or set(config[part]["layer_names"]) - {"self", "cross"}:
+                raise ModelError(f"model config: {part}.layer_names must be a list of 'self'/'cross'")
+        if config["backbone"] == "lite":
+            if len(config["lite"]["dims"]) != 3:
+                raise ModelError("model config: lite.dims must list 3 widths (1/2, 1/4, 1/8)")
+            if config["lite"]["fine_dim"] != config["fine"]["d_model"]:
+                raise ModelError("model config: lite.fine_dim must equal fine.d_model")
+        elif config["backbone"] == "resnetfpn":
+            if config["resnetfpn"]["block_dims"][2] != config["coarse"]["d_model"]:
+                raise ModelError("model config: resnetfpn.block_dims[2] must equal coarse.d_model")
+            if config["resnetfpn"]["block_dims"][0] != config["fine"]["d_model"]:
+                raise ModelError("model config: resnetfpn.block_dims[0] must equal fine.d_model")
+        else:
+            raise ModelError(f"model config: unknown backbone {config['backbone']!r}")
+        float(config["match"]["thr"]), int(config["match"]["border_rm"]), float(config["match"]["temperature"])
+    except (KeyError, TypeError, IndexError) as err:
+        raise ModelError(f"model config: missing or malformed entry ({err})") from None
+
+
+class LoFTRMatcher(nn.Module):
+    """LoFTR: shared backbone, sine positional encoding, linear-attention coarse transformer,
+    dual-softmax coarse matching, fine windows + fine transformer + expectation refinement.
+
+    Images are ``(B, 1, H, W)`` float32 in [0, 1] with H and W multiples of 8. See the module
+    docstring for how cells and fine offsets become pixel coordinates.
+    """
+
+    def __init__(self, config: dict, config_name: str = "custom") -> None:
+        super().__init__()
+        validate_config(config)
+        self.config = copy.deepcopy(config)
+        self.config_name = config_name
+        #: pixel-centre coordinate of coarse cell (0, 0) along x and y: 0 for our weights (the
+        #: supervision puts cell (c, r) on pixel 8 (c, r)); -0.5 for official LoFTR weights, whose
+        #: reference frame puts pixel centres at +0.5 (see kornia's LoFTR docs)
+        self.coarse_offset = 0.0
+        cc, fc = self.config["coarse"], self.config["fine"]
+        if self.config["backbone"] == "resnetfpn":
+            self.backbone: nn.Module = ResNetFPN_8_2(self.config["resnetfpn"])
+        else:
+            lite = self.config["lite"]
+            self.backbone = LiteFPN(lite["dims"], lite["fine_dim"], cc["d_model"])
+        self.pos_encoding = SinePositionEncoding(cc["d_model"], temp_bug_fix=cc["temp_bug_fix"])
+        self.loftr_coarse = LocalFeatureTransformer(dict(cc))
+        # kornia's FinePreprocess only for its parameters (down_proj, merge_feat): the window gather is
+        # done here so that it exports to ONNX with index tensors.
+        self.fine_preprocess = FinePreprocess(_kornia_fine_cfg(self.config))
+        self.loftr_fine = LocalFeatureTransformer(dict(fc))
+        _use_traceable_attention(self.loftr_coarse)
+        _use_traceable_attention(self.loftr_fine)
+
+    # ------------------------------------------------------------------ coarse
+    def _check_images(self, image0: Tensor, image1: Tensor) -> None:
+        for name, im in (("image0", image0), ("image1", image1)):
+            if im.dim() != 4 or im.shape[1] != 1:
+                raise InputError(f"{name}: expected shape (B, 1, H, W), got {tuple(im.shape)}")
+            if im.shape[2] % COARSE_STRIDE or im.shape[3] % COARSE_STRIDE or im.shape[2] < 2 * COARSE_STRIDE \
+                    or im.shape[3] < 2 * COARSE_STRIDE:
+                raise InputError(f"{name}: height and width must be multiples of {COARSE_STRIDE} and at least "
+                                 f"{2 * COARSE_STRIDE}, got {tuple(im.shape[2:])}")
+        if image0.shape != image1.shape:
+            raise InputError(f"image0 {tuple(image0.shape)} and image1 {tuple(image1.shape)} differ in shape")
+
+    def forward_coarse(self, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Coarse stage.
+
+        Returns ``conf`` (B, L, L) dual-softmax confidence between the row-major 1/8 cells of image0
+        (rows) and image1 (columns), L = H/8 * W/8, and ``feat_f0``, ``feat_f1`` (B, 2 Cf, H/2, W/2):
+        the fine feature map (first Cf channels) followed by the transformed coarse feature of the
+        covering coarse cell, projected to Cf (next Cf channels). :meth:`forward_fine` consumes them.
+        """
+        if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+            self._check_images(image0, image1)
+        b = image0.shape[0]
+        feat_c, feat_f = self.backbone(torch.cat([image0, image1], dim=0))
+        feat_c = self.pos_encoding(feat_c)
+        hc, wc = feat_c.shape[2], feat_c.shape[3]
+        tokens = feat_c.flatten(2).transpose(1, 2).contiguous()          # (2B, L, C), row-major cells
+        t0, t1 = self.loftr_coarse(tokens[:b], tokens[b:])
+        c = t0.shape[2]
+        sim = torch.einsum("blc,bsc->bls", t0, t1) / (c * self.config["match"]["temperature"])
+        conf = F.softmax(sim, dim=1) * F.softmax(sim, dim=2)
+        ctx = self.fine_preprocess.down_proj(torch.cat([t0, t1], dim=0))   # (2B, L, Cf)
+        ctx = ctx.transpose(1, 2).reshape(2 * b, -1, hc, wc)
+        ctx = ctx.repeat_interleave(COARSE_STRIDE // FINE_STRIDE, dim=2)
+        ctx = ctx.repeat_interleave(COARSE_STRIDE // FINE_STRIDE, dim=3)
+        ctx = ctx[..., : feat_f.shape[2], : feat_f.shape[3]]
+        fine = torch.cat([feat_f, ctx], dim=1)
+        return conf, fine[:b], fine[b:]
+
+    # ------------------------------------------------------------------ fine
+    def _windows(self, feat: Tensor, b_ids: Tensor, ids: Tensor) -> Tensor:
+        """(B, C, Hf, Wf) -> (M, FINE_WINDOW**2, C): the window centred on fine cell 4 * (col, row) of
+        coarse cell ``ids``, zero outside the map, row-major inside the window."""
+        pad = FINE_WINDOW // 2
+        step = COARSE_STRIDE // FINE_STRIDE
+        padded = F.pad(feat, (pad, pad, pad, pad))
+        bsz, ch, hp, wp = padded.shape
+        wc = feat.shape[3] // step
+        offs = torch.arange(FINE_WINDOW, device=feat.device, dtype=ids.dtype)
+        rows = (ids // wc * step)[:, None] + offs                           # (M, W)
+        cols = (ids % wc * step)[:, None] + offs
+        flat = (b_ids[:, None, None] * (hp * wp) + rows[:, :, None] * wp + cols[:, None, :]).reshape(-1)
+        table = padded.permute(0, 2, 3, 1).reshape(bsz * hp * wp, ch)
+        return table.index_select(0, flat).reshape(ids.shape[0], FINE_WINDOW * FINE_WINDOW, ch)
+
+    def forward_fine(self, feat_f0: Tensor, feat_f1: Tensor, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor) -> Tensor:
+        """Fine stage for M coarse matches (int64 ``b_ids``, ``i_ids``, ``j_ids``, shape (M,)).
+
+        Returns (M, 3): the expected position ``(dx, dy)`` of image0's window centre inside image1's
+        5 x 5 window, in [-1, 1] units of the half window (4 pixels), and its standard deviation
+        (sum of the x and y std, same units), as LoFTR's FineMatching.
+        """
+        cf = self.config["fine"]["d_model"]
+        w0 = self._windows(feat_f0, b_ids, i_ids)
+        w1 = self._windows(feat_f1, b_ids, j_ids)
+        centre = FINE_WINDOW * FINE_WINDOW // 2
+        merge = self.fine_preprocess.merge_feat
+        w0 = merge(torch.cat([w0[..., :cf], w0[:, centre:centre + 1, cf:].expand(-1, w0.shape[1], -1)], -1))
+        w1 = merge(torch.cat([w1[..., :cf], w1[:, centre:centre + 1, cf:].expand(-1, w1.shape[1], -1)], -1))
+        w0, w1 = self.loftr_fine(w0, w1)
+        sim = torch.einsum("mc,mrc->mr", w0[:, centre], w1) / cf ** 0.5
+        heat = F.softmax(sim, dim=1)                                         # (M, WW)
+        g = torch.linspace(-1.0, 1.0, FINE_WINDOW, device=heat.device, dtype=heat.dtype)
+        gx = g.repeat(FINE_WINDOW)                                           # x varies fastest (row-major)
+        gy = g.repeat_interleave(FINE_WINDOW)
+        grid = torch.stack([gx, gy], dim=-1)                                 # (WW, 2)
+        mean = heat @ grid                                                   # (M, 2)
+        var = heat @ (grid ** 2) - mean ** 2
+        # sqrt's gradient is infinite at 0: clamp the value and stop the gradient below the floor
+        std = torch.sqrt(torch.clamp(var, min=1e-10)).sum(-1, keepdim=True)
+        return torch.cat([mean, std], dim=-1)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def forward(self, image0: Tensor, image1: Tensor, threshold: float | None = None) -> dict:
+        """Match two image batches (inference).
+
+        Returns ``points0``, ``points1`` (M, 2) float pixel (x, y) at input resolution, (0, 0) the
+        centre of the top-left pixel; ``confidence`` (M,) the coarse dual-softmax score; and
+        ``batch_ids`` (M,). A match is a mutual nearest neighbour of ``conf`` above ``threshold``
+        (config ``match.thr`` by default) with both cells at least ``match.border_rm`` cells from
+        the edge.
+        """
+        thr = self.config["match"]["thr"] if threshold is None else float(threshold)
+        conf, ff0, ff1 = self.forward_coarse(image0, image1)
+        hc, wc = image0.shape[2] // COARSE_STRIDE, image0.shape[3] // COARSE_STRIDE
+        b_ids, i_ids, j_ids, mconf = coarse_matches(conf, hc, wc, thr, self.config["match"]["border_rm"])
+        if b_ids.numel():
+            expec = self.forward_fine(ff0, ff1, b_ids, i_ids, j_ids)
+        else:
+            expec = conf.new_zeros((0, 3))
+        p0 = cell_to_pixel(i_ids, wc).to(conf.dtype) + self.coarse_offset
+        p1 = cell_to_pixel(j_ids, wc).to(conf.dtype) + expec[:, :2] * FINE_OFFSET_SCALE + self.coarse_offset
+        return {"points0": p0, "points1": p1, "confidence": mconf, "batch_ids": b_ids, "fine_std": expec[:, 2]}
+
+
+def cell_to_pixel(ids: Tensor, wc: int) -> Tensor:
+    """Row-major coarse cell index -> (x, y) pixel of the cell's anchor: ``8 * (i % wc, i // wc)``."""
+    return torch.stack([ids % wc, ids // wc], dim=-1) * COARSE_STRIDE
+
+
+def coarse_matches(conf: Tensor, hc: int, wc: int, thr: float, border: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Mutual nearest neighbours of ``conf`` (B, L, L) above ``thr`` whose cells (row, col) are at
+    least ``border`` cells from every edge of the ``hc`` x ``wc`` grid. Returns (b_ids, i_ids, j_ids,
+    confidence)."""
+    row_max, j_best = conf.max(dim=2)
+    col_max = conf.amax(dim=1)
+    mutual = torch.gather(col_max, 1, j_best) == row_max
+    cells = torch.arange(hc * wc, device=conf.device)
+    r, c = cells // wc, cells % wc
+    inside = (r >= border) & (r < hc - border) & (c >= border) & (c < wc - border)
+    keep = (row_max > thr) & mutual & inside[None, :] & inside[j_best]
+    b_ids, i_ids = torch.where(keep)
+    j_ids = j_best[b_ids, i_ids]
+    return b_ids, i_ids, j_ids, row_max[b_ids, i_ids]
+
+
+def build_model(name_or_config: str | dict) -> LoFTRMatcher:
+    """A fresh model from a config name (``full``, ``lite``, ``tiny``) or a config dict."""
+    if isinstance(name_or_config, str):
+        if name_or_config not in MODEL_CONFIGS:
+            raise ModelError(f"--config {name_or_config!r}: unknown model config (choose from "
+                             f"{', '.join(MODEL_CONFIGS)})")
+        return LoFTRMatcher(MODEL_CONFIGS[name_or_config], name_or_config)
+    if not isinstance(name_or_config, dict):
+        raise ModelError(f"model config must be a name or a dict, got {type(name_or_config).__name__}")
+    name = next((k for k, v in MODEL_CONFIGS.items() if v == name_or_config), "custom")
+    return LoFTRMatcher(name_or_config, name)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def config_summary(model: LoFTRMatcher) -> dict[str, Any]:
+    """Plain-value description of a model for sidecars and model cards."""
+    return {"config_name": model.config_name, "config": copy.deepcopy(model.config),
+            "coarse_stride": COARSE_STRIDE, "fine_stride": FINE_STRIDE, "fine_window": FINE_WINDOW,
+            "fine_offset_scale_px": FINE_OFFSET_SCALE, "parameters": count_parameters(model)}
