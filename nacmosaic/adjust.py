@@ -1,0 +1,202 @@
+"""Global adjustment: all frame corrections solved together by robust least squares over every
+accepted pair's inlier correspondences, so errors do not accumulate along chains.
+
+Each frame k gets a correction ``H_k`` (3x3, grid pixels): a ground point that the frame's input
+georeferencing places at grid position p truly lies at ``H_k(p)``. A pair's correspondences
+(p_i, p_j) (the same ground point as placed by frames i and j) give residuals
+``H_i(p_i) - H_j(p_j)`` in grid pixels. Fixed frames (the anchor, or a reference map) keep their
+given correction.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+
+from nacmosaic.geometry import apply, check_model, fit
+
+log = logging.getLogger(__name__)
+
+_N_PARAMS = {"translation": 2, "similarity": 4, "affine": 6, "homography": 8}
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """Correspondences between frames i and j: (N, 2) grid pixels in each frame's input placement."""
+
+    i: int
+    j: int
+    points_i: np.ndarray
+    points_j: np.ndarray
+
+
+@dataclass(frozen=True)
+class Adjustment:
+    """Solved corrections (None for frames in no constraint and not fixed), per-constraint RMS
+    residual after adjustment (grid pixels), and the solver's message."""
+
+    transforms: list
+    pair_rms: list
+    message: str
+
+
+def _norm(centre: np.ndarray, scale: float) -> np.ndarray:
+    return np.array([[1 / scale, 0, -centre[0] / scale], [0, 1 / scale, -centre[1] / scale], [0, 0, 1.0]])
+
+
+def _matrix(theta: np.ndarray, model: str) -> np.ndarray:
+    a = np.eye(3)
+    if model == "translation":
+        a[0, 2], a[1, 2] = theta
+    elif model == "similarity":
+        s, r, tx, ty = theta
+        a[:2] = [[1 + s, -r, tx], [r, 1 + s, ty]]
+    else:
+        a[:2] = [[1 + theta[0], theta[1], theta[4]], [theta[2], 1 + theta[3], theta[5]]]
+        if model == "homography":
+            a[2, :2] = theta[6:8]
+    return a
+
+
+def _params(a: np.ndarray, model: str) -> np.ndarray:
+    a = a / a[2, 2]
+    if model == "translation":
+        return np.array([a[0, 2], a[1, 2]])
+    if model == "similarity":
+        return np.array([(a[0, 0] + a[1, 1]) / 2 - 1, (a[1, 0] - a[0, 1]) / 2, a[0, 2], a[1, 2]])
+    out = [a[0, 0] - 1, a[0, 1], a[1, 0], a[1, 1] - 1, a[0, 2], a[1, 2]]
+    if model == "homography":
+        out += [a[2, 0], a[2, 1]]
+    return np.array(out)
+
+
+def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: Mapping[int, np.ndarray],
+           centres: np.ndarray, scales: np.ndarray, regularization: float = 10.0,
+           loss_scale_px: float = 1.0) -> Adjustment:
+    """Solve every frame's correction of type ``model``.
+
+    ``fixed``: frame index -> its correction (kept as given; at least one per connected group).
+    ``centres`` (n, 2) and ``scales`` (n,) in grid pixels normalise each frame's parameters;
+    ``regularization`` pulls each non-translation parameter towards identity: a term that moves
+    the frame's edge by d pixels costs like ``regularization * d`` pixels of residual, so rotation,
+    scale and perspective need the evidence of many correspondences (map-projected frames are
+    off mainly by shifts; weak cross-strip pairs would otherwise let noise tilt whole rows).
+    Robust ``soft_l1`` loss with scale ``loss_scale_px`` pixels.
+    """
+    check_model(model)
+    k = _N_PARAMS[model]
+    involved = sorted({c.i for c in constraints} | {c.j for c in constraints} | set(fixed))
+    free = [f for f in involved if f not in fixed]
+    index = {f: n for n, f in enumerate(free)}
+    norms = {f: _norm(np.asarray(centres[f], float), float(scales[f])) for f in involved}
+    initial = _initial(constraints, model, fixed, involved)
+
+    theta0 = np.zeros(len(free) * k)
+    for f in free:
+        h0 = initial.get(f, np.eye(3))
+        theta0[index[f] * k:(index[f] + 1) * k] = _params(norms[f] @ h0 @ np.linalg.inv(norms[f]), model)
+
+    weights = [np.sqrt(min(1.0, 200.0 / max(len(c.points_i), 1))) for c in constraints]
+    reg_mask = np.ones(k, bool)
+    reg_mask[{"translation": [0, 1], "similarity": [2, 3], "affine": [4, 5], "homography": [4, 5]}[model]] = False
+
+    def transforms(theta: np.ndarray) -> dict:
+        out = {f: np.asarray(h, float) for f, h in fixed.items()}
+        for f in free:
+            t = theta[index[f] * k:(index[f] + 1) * k]
+            out[f] = np.linalg.inv(norms[f]) @ _matrix(t, model) @ norms[f]
+        return out
+
+    def fun(theta: np.ndarray) -> np.ndarray:
+        hs = transforms(theta)
+        parts = [w * (apply(hs[c.i], c.points_i) - apply(hs[c.j], c.points_j)).ravel()
+                 for c, w in zip(constraints, weights)]
+        for f in free:
+            t = theta[index[f] * k:(index[f] + 1) * k]
+            parts.append(regularization * float(scales[f]) * t[reg_mask])
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    if free and constraints:
+        sparsity = _sparsity(constraints, free, index, k, int(reg_mask.sum()))
+        sol = least_squares(fun, theta0, jac_sparsity=sparsity, loss="soft_l1", f_scale=loss_scale_px,
+                            x_scale="jac", method="trf", max_nfev=200)
+        theta, message = sol.x, sol.message
+    else:
+        theta, message = theta0, "nothing to solve"
+    hs = transforms(theta)
+    out = [hs.get(f) for f in range(n_frames)]
+    rms = []
+    for c in constraints:
+        r = np.linalg.norm(apply(hs[c.i], c.points_i) - apply(hs[c.j], c.points_j), axis=1)
+        rms.append(float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan"))
+    return Adjustment(out, rms, str(message))
+
+
+def _initial(constraints, model, fixed, involved) -> dict:
+    """Chain pairwise fits outward from the fixed frames (breadth first) for a starting point."""
+    adj: dict[int, list] = {f: [] for f in involved}
+    for c in constraints:
+        if len(c.points_i) >= 4:
+            m = fit(c.points_i, c.points_j, model)  # i -> j
+            adj[c.i].append((c.j, np.linalg.inv(m)))
+            adj[c.j].append((c.i, m))
+    known = {f: np.asarray(h, float) for f, h in fixed.items()}
+    queue = deque(known)
+    while queue:
+        a = queue.popleft()
+        for b, m in adj.get(a, []):
+            if b not in known:
+                # H_b(p_b) = H_a(p_a) with p_b = M_ab(p_a): H_b = H_a M_ab^-1; ``m`` already is that inverse.
+                known[b] = known[a] @ m
+                queue.append(b)
+    return known
+
+
+def _sparsity(constraints, free, index, k, n_reg) -> lil_matrix:
+    rows = sum(2 * len(c.points_i) for c in constraints) + n_reg * len(free)
+    s = lil_matrix((rows, len(free) * k), dtype=np.int8)
+    r = 0
+    for c in constraints:
+        n = 2 * len(c.points_i)
+        for f in (c.i, c.j):
+            if f in index:
+                s[r:r + n, index[f] * k:(index[f] + 1) * k] = 1
+        r += n
+    for f in free:
+        for q in range(n_reg):
+            s[r, index[f] * k:(index[f] + 1) * k] = 1
+            r += 1
+    return s
+
+
+def best_connected(group: Sequence[int], constraints: Sequence[Constraint]) -> int:
+    """The frame of ``group`` with the most accepted pairs (ties: most correspondences)."""
+    score = {f: (0, 0) for f in group}
+    for c in constraints:
+        for f in (c.i, c.j):
+            if f in score:
+                score[f] = (score[f][0] + 1, score[f][1] + len(c.points_i))
+    return max(group, key=lambda f: (score[f], -f))
+
+
+def solve_gains(n_frames: int, pair_means: Sequence[tuple[int, int, float, float]], fixed: Sequence[int]) -> np.ndarray:
+    """Multiplicative tone gains g (n,) with g_i m_i ~ g_j m_j over each overlap, solved in the
+    log domain by least squares; each frame in ``fixed`` keeps gain 1, unconstrained frames too."""
+    g = np.ones(n_frames)
+    rows = [(i, j, np.log(mj / mi)) for i, j, mi, mj in pair_means if mi > 0 and mj > 0]
+    if not rows:
+        return g
+    a = np.zeros((len(rows) + len(fixed), n_frames))
+    b = np.zeros(len(rows) + len(fixed))
+    for r, (i, j, v) in enumerate(rows):
+        a[r, i], a[r, j], b[r] = 1.0, -1.0, v
+    for r, f in enumerate(fixed, start=len(rows)):
+        a[r, f] = 10.0
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    return np.exp(sol)
