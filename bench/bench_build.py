@@ -7,7 +7,7 @@ them needs little memory. The build runs in a child process; its peak RSS
 (``resource.getrusage(RUSAGE_CHILDREN)``) and wall time are printed.
 
     python bench/bench_build.py                      # full size
-    python bench/bench_build.py --width 1266 --height 5000 --workdir /tmp/bench_small
+    python bench/bench_build.py --width 1266 --height 5000 --workdir bench_out/small
 """
 
 from __future__ import annotations
