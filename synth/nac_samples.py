@@ -25,8 +25,10 @@ from affine import Affine
 from nacmosaic.atomic import atomic_output
 from nacmosaic.errors import InputError
 
-# (azimuth_deg, elevation_deg) of frames A, B, C (top row) and D, E, F (bottom row).
-DEFAULT_SUNS = ((0.0, 3.0), (36.0, 4.5), (72.0, 6.0), (180.0, 1.5), (144.0, 5.0), (108.0, 2.0))
+# (azimuth_deg, elevation_deg) of frames A, B, C (top row) and D, E, F (bottom row). A and D (suns
+# 180 deg apart) get the higher elevations: with D's sun at 1.5 deg from the south, their whole
+# overlap lay in one cast shadow in D, leaving nothing for any matcher to see.
+DEFAULT_SUNS = ((0.0, 5.0), (36.0, 3.0), (72.0, 1.5), (180.0, 6.0), (144.0, 2.5), (108.0, 4.0))
 NAMES = ("A", "B", "C", "D", "E", "F")
 
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from nacmosaic.errors import OutputError
+from nacmosaic.match.loftr import CoarseFeatures, coarse_confidence_rows
 from nacmosaic.models import read_manifest, sha256_file
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.export import export_onnx, output_paths
@@ -44,18 +45,25 @@ def _textured(h, w, seed):
 
 @pytest.mark.parametrize("size", [(64, 96), (80, 120)])
 def test_onnx_matches_torch(exported, size):
-    model, info, _ = exported
+    model, info, out = exported
     h, w = size
     im0, im1 = _textured(h, w, seed=h)
     with torch.no_grad():
-        conf, f0, f1 = model.forward_coarse(im0, im1)
+        conf, _, _ = model.forward_coarse(im0, im1)
+        c0, c1, f0, f1 = model.forward_coarse_features(im0, im1)
         b, i, j, _ = coarse_matches(conf, h // 8, w // 8, 0.0, 0)
         expec = model.forward_fine(f0, f1, b, i, j)
     coarse = ort.InferenceSession(info["coarse"], providers=["CPUExecutionProvider"])
     fine = ort.InferenceSession(info["fine"], providers=["CPUExecutionProvider"])
-    o_conf, o_f0, o_f1 = coarse.run(None, {"image0": im0.numpy(), "image1": im1.numpy()})
-    assert o_conf.shape == (1, (h // 8) * (w // 8), (h // 8) * (w // 8))
-    np.testing.assert_allclose(o_conf, conf.numpy(), atol=1e-5)
+    o_c0, o_c1, o_f0, o_f1 = coarse.run(None, {"image0": im0.numpy(), "image1": im1.numpy()})
+    cells, ch = (h // 8) * (w // 8), model.config["coarse"]["d_model"]
+    assert o_c0.shape == o_c1.shape == (1, cells, ch)
+    np.testing.assert_allclose(o_c0, c0.numpy(), atol=1e-5)
+    np.testing.assert_allclose(o_c1, c1.numpy(), atol=1e-5)
+    # the app's numpy dual softmax on the ONNX features is the model's confidence matrix
+    side = json.loads(output_paths(out)["sidecar"].read_text())
+    o_conf = coarse_confidence_rows(CoarseFeatures(o_c0[0], o_c1[0], side["coarse_temperature"]), chunk=7)
+    np.testing.assert_allclose(o_conf, conf[0].numpy(), atol=1e-5)
     np.testing.assert_allclose(o_f0, f0.numpy(), atol=1e-4)
     assert b.numel() >= 2
     (o_exp,) = fine.run(None, {"feat_f0": o_f0, "feat_f1": o_f1, "b_ids": b.numpy(), "i_ids": i.numpy(),
@@ -70,6 +78,9 @@ def test_sidecar_records_checksums_and_conventions(exported, tmp_path):
     assert side["coarse"]["sha256"] == sha256_file(paths["coarse"])
     assert side["fine"]["sha256"] == sha256_file(paths["fine"])
     assert (side["coarse_stride"], side["fine_stride"], side["fine_window"]) == (8, 2, 5)
+    assert side["version"] == 2 and side["coarse_output"] == "features"
+    assert side["coarse"]["outputs"] == ["feat_c0", "feat_c1", "feat_f0", "feat_f1"]
+    assert side["coarse_temperature"] == pytest.approx(model.config["match"]["temperature"])
     assert side["config"] == model.config and side["config_name"] == "tiny"
     assert max(side["parity_max_abs_diff"].values()) < 1e-4
     manifest = read_manifest(paths["sidecar"])     # the app's reader understands it

@@ -18,9 +18,12 @@ import pytest
 
 from nacmosaic.errors import InputError, ModelError
 from nacmosaic.match.base import get_matcher
-from nacmosaic.match.loftr import LoftrOnnxMatcher, prepare_pair, select_coarse_matches, working_size
+from nacmosaic.match.loftr import (CoarseFeatures, LoftrOnnxMatcher, coarse_confidence_rows, dual_softmax_best,
+                                   prepare_pair, select_coarse_matches, select_matches_from_features,
+                                   working_size)
 from nacmosaic.models import find_manifest, read_manifest, sha256_file, write_manifest
 
+PATCH_TEMPERATURE = 0.02
 SHIFT = (10.0, -6.0)  # image1 = image0 content moved by (+10, -6) px: x1 = x0 + 10, y1 = y0 - 6
 
 
@@ -58,9 +61,8 @@ def build_patch_model(folder: Path, name: str = "patch") -> Path:
                 c = normalise(F.unfold(F.pad(im, (15, 15, 15, 15)), 31, stride=8))    # (1, 961, L)
                 f = normalise(F.unfold(F.pad(im, (3, 3, 3, 3)), 7, stride=2))        # (1, 49, H/2*W/2)
                 feats.append((c, f.reshape(1, 49, h // 2, w // 2)))
-            sim = torch.einsum("bcl,bcs->bls", feats[0][0], feats[1][0]) / 0.02
-            conf = F.softmax(sim, 1) * F.softmax(sim, 2)
-            return conf, feats[0][1], feats[1][1]
+            # matching features (1, L, 961); the glue forms S = feat_c0 feat_c1^T / PATCH_TEMPERATURE
+            return feats[0][0].transpose(1, 2), feats[1][0].transpose(1, 2), feats[0][1], feats[1][1]
 
     class Fine(torch.nn.Module):
         def forward(self, feat_f0, feat_f1, b_ids, i_ids, j_ids):
@@ -86,7 +88,7 @@ def build_patch_model(folder: Path, name: str = "patch") -> Path:
     img = torch.rand(1, 1, 64, 80)
     coarse_path, fine_path = folder / f"{name}.coarse.onnx", folder / f"{name}.fine.onnx"
     torch.onnx.export(Coarse(), (img, img), str(coarse_path), input_names=["image0", "image1"],
-                      output_names=["conf", "feat_f0", "feat_f1"], dynamo=False,
+                      output_names=["feat_c0", "feat_c1", "feat_f0", "feat_f1"], dynamo=False,
                       dynamic_axes={"image0": {2: "h", 3: "w"}, "image1": {2: "h", 3: "w"}})
     ff = torch.rand(1, 49, 32, 40)
     ids = torch.tensor([11, 12, 13], dtype=torch.int64)
@@ -97,7 +99,8 @@ def build_patch_model(folder: Path, name: str = "patch") -> Path:
                                                   "expec_f": {0: "m"}})
     manifest = folder / f"{name}.json"
     write_manifest(manifest, coarse_path, fine_path, name=name, coarse_stride=8, fine_stride=2,
-                   fine_window=5, coarse_offset=0.0, threshold=0.2, border_rm=1)
+                   fine_window=5, coarse_offset=0.0, threshold=0.2, border_rm=1, version=2,
+                   coarse_output="features", coarse_temperature=PATCH_TEMPERATURE)
     return manifest
 
 
@@ -165,6 +168,52 @@ def test_select_coarse_matches_rules():
     # an extent of 3 rows puts row 2 (cells 10-14) on the border
     i, j, _ = select_coarse_matches(conf, grid, grid, 0.2, 1, extent0=(3, 5))
     assert i.tolist() == [6]
+
+
+def _direct_dual_softmax(f0, f1, temperature):
+    s = f0.astype(np.float64) @ f1.astype(np.float64).T / temperature
+    a = np.exp(s - s.max(axis=0, keepdims=True))
+    b = np.exp(s - s.max(axis=1, keepdims=True))
+    return a / a.sum(axis=0, keepdims=True) * (b / b.sum(axis=1, keepdims=True))
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 13, 64, 1000])
+def test_chunked_dual_softmax_equals_full_matrix(chunk):
+    """The chunked numpy selection on features is the selection on the full confidence matrix,
+    for chunk sizes that do not divide L (and one larger than L)."""
+    rng = np.random.default_rng(chunk)
+    grid = (9, 11)
+    l = grid[0] * grid[1]
+    f1 = rng.normal(size=(l, 16)).astype(np.float32) / 4
+    f0 = (f1[rng.permutation(l)] + 0.05 * rng.normal(size=(l, 16))).astype(np.float32)
+    coarse = CoarseFeatures(f0, f1, 0.1)
+    conf = _direct_dual_softmax(f0, f1, 0.1)
+    valid0, valid1 = rng.random(l) > 0.1, rng.random(l) > 0.1
+    for args in [dict(), dict(valid0=valid0, valid1=valid1, extent0=(8, 10), extent1=(9, 9))]:
+        i_ref, j_ref, c_ref = select_coarse_matches(conf, grid, grid, 0.2, 1, **args)
+        i, j, c = select_matches_from_features(coarse, grid, grid, 0.2, 1, chunk=chunk, **args)
+        assert len(i_ref) > 10
+        assert i.tolist() == i_ref.tolist() and j.tolist() == j_ref.tolist()
+        np.testing.assert_allclose(c, c_ref, rtol=2e-5)
+    # chunks reduce in order, so threads change nothing
+    one, two = dual_softmax_best(coarse, chunk, workers=1), dual_softmax_best(coarse, chunk, workers=2)
+    assert all(np.array_equal(x, y) for x, y in zip(one, two))
+    # float32 similarities, as in the model: agreement to float32 rounding of S (|S| ~ 10 here)
+    np.testing.assert_allclose(coarse_confidence_rows(coarse, chunk=chunk), conf, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(coarse_confidence_rows(coarse, [5, 0, 98], chunk=chunk), conf[[5, 0, 98]],
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_old_format_model_asks_for_reexport(patch_model, tmp_path):
+    data = json.loads(patch_model.read_text())
+    for key in ("coarse_output", "coarse_temperature"):
+        data.pop(key)
+    for role in ("coarse", "fine"):
+        data[role]["file"] = str(patch_model.parent / data[role]["file"])
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(data))
+    with pytest.raises(ModelError, match="re-export"):
+        LoftrOnnxMatcher(old)
 
 
 def test_working_size_and_prepare():
@@ -263,6 +312,7 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     # 2. ONNX Runtime computes the same confidences
     onnx_conf = onnx_matcher.coarse_confidence(pair)
     assert np.abs(onnx_conf - conf[0].numpy()).max() < 1e-5
+    assert np.abs(onnx_matcher.coarse_confidence(pair, 37) - conf[0, 37].numpy()).max() < 1e-5
 
     # 3. end to end: the same points as torch forward(), up to near-ties of random weights
     got = onnx_matcher.match(im0, im1)

@@ -35,7 +35,7 @@ import torch
 from nacmosaic.atomic import atomic_output
 from nacmosaic.errors import InputError, OutputError
 from nacmosaic.match.base import Matcher, Matches, get_matcher
-from nacmosaic.match.loftr import LoftrPipeline
+from nacmosaic.match.loftr import CoarseFeatures, LoftrPipeline
 from nacmosaic.progress import track
 
 log = logging.getLogger(__name__)
@@ -94,9 +94,12 @@ class TorchLoftrMatcher(LoftrPipeline):
 
     @torch.inference_mode()
     def _run_coarse(self, t0, t1):
-        conf, f0, f1 = self.model.forward_coarse(torch.from_numpy(t0).to(self.device),
-                                                 torch.from_numpy(t1).to(self.device))
-        return conf[0].float().cpu().numpy(), (f0, f1)
+        c0, c1, f0, f1 = self.model.forward_coarse_features(torch.from_numpy(t0).to(self.device),
+                                                            torch.from_numpy(t1).to(self.device))
+        # the glue's chunked dual softmax replaces the model's full L x L confidence matrix
+        coarse = CoarseFeatures(c0[0].float().cpu().numpy(), c1[0].float().cpu().numpy(),
+                                float(self.model.config["match"]["temperature"]))
+        return coarse, (f0, f1)
 
     @torch.inference_mode()
     def _run_fine(self, state, i_ids, j_ids):

@@ -145,7 +145,7 @@ def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[flo
         from nacmosaic.match.loftr import LoftrOnnxMatcher
 
         matcher = LoftrOnnxMatcher(model_path, max_size=max_size)
-        conf = matcher.coarse_confidence(pair)[query]
+        conf = matcher.coarse_confidence(pair, query)
         source = matcher.manifest.path.name + " (no checkpoint: confidence only)"
     maps.append(("coarse confidence row", conf))
     img0 = pair.tensor0[0, 0, : pair.extent0[0] * stride, : pair.extent0[1] * stride]

@@ -1,15 +1,20 @@
 """Export a LoFTR checkpoint to two ONNX graphs plus a JSON sidecar (the model manifest).
 
 ``STEM.coarse.onnx``: inputs ``image0``, ``image1`` float32 (1, 1, H, W) in [0, 1] (H, W multiples
-of 8, dynamic) -> ``conf`` (1, L, L), ``feat_f0``, ``feat_f1`` (1, 2 Cf, H/2, W/2).
+of 8, dynamic) -> ``feat_c0``, ``feat_c1`` (1, L, C) coarse matching features (L = H/8 * W/8),
+``feat_f0``, ``feat_f1`` (1, 2 Cf, H/2, W/2). The app computes ``S = feat_c0 feat_c1^T / T`` with
+T the sidecar's ``coarse_temperature`` and the dual softmax in numpy, in row chunks: a graph
+returning the (L, L) confidence needs gigabytes at 1024 px (sidecar ``"coarse_output":
+"features"``, version 2; version 1 graphs returned ``conf``).
 ``STEM.fine.onnx``: inputs ``feat_f0``, ``feat_f1``, ``b_ids``, ``i_ids``, ``j_ids`` (int64 (M,),
 M dynamic) -> ``expec_f`` (M, 3) = (dx, dy, std) in half-window units.
 ``STEM.json``: config, strides, matching threshold and border, sha256 of both graphs, and the
-ONNX-vs-torch difference measured on the tracing sample. Coordinates as in :mod:`training.model`:
+ONNX-vs-torch difference measured on the tracing sample (features, and the confidence recomputed
+from the ONNX features in numpy). Coordinates as in :mod:`training.model`:
 point0 = 8 (col0, row0), point1 = 8 (col1, row1) + 4 (dx, dy), pixel-centre convention.
 
 The whole model does not export as one graph (the match count is data dependent), hence the two
-graphs with the mutual-nearest-neighbour selection done in numpy between them.
+graphs with the dual softmax and mutual-nearest-neighbour selection done in numpy between them.
 """
 
 from __future__ import annotations
@@ -27,12 +32,16 @@ from torch import nn
 
 from nacmosaic.atomic import atomic_output, check_output_path
 from nacmosaic.errors import InputError, ModelError
+from nacmosaic.match.loftr import COARSE_OUTPUT_FEATURES, CoarseFeatures, coarse_confidence_rows
 from training.checkpoint import load_checkpoint
 from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW, LoFTRMatcher, coarse_matches, config_summary
 
 log = logging.getLogger(__name__)
 
 OPSET = 17
+#: sidecar version: 2 = coarse graph returns matching features instead of the confidence matrix
+VERSION = 2
+COARSE_OUTPUTS = ["feat_c0", "feat_c1", "feat_f0", "feat_f1"]
 
 
 class _Coarse(nn.Module):
@@ -41,7 +50,7 @@ class _Coarse(nn.Module):
         self.model = model
 
     def forward(self, image0, image1):
-        return self.model.forward_coarse(image0, image1)
+        return self.model.forward_coarse_features(image0, image1)
 
 
 class _Fine(nn.Module):
@@ -105,15 +114,16 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
     hc, wc = height // COARSE_STRIDE, width // COARSE_STRIDE
     try:
         with torch.no_grad():
-            conf, ff0, ff1 = model.forward_coarse(im0, im1)
+            conf, _, _ = model.forward_coarse(im0, im1)
+            fc0, fc1, ff0, ff1 = model.forward_coarse_features(im0, im1)
             b, i, j, _ = coarse_matches(conf, hc, wc, 0.0, 0)
             if b.numel() < 2:
                 raise ModelError("export: the tracing sample produced fewer than 2 coarse matches")
             expec = model.forward_fine(ff0, ff1, b, i, j)
         with atomic_output(paths["coarse"]) as tmp:
-            _export(_Coarse(model), (im0, im1), tmp, ["image0", "image1"], ["conf", "feat_f0", "feat_f1"],
+            _export(_Coarse(model), (im0, im1), tmp, ["image0", "image1"], COARSE_OUTPUTS,
                     {"image0": {2: "height", 3: "width"}, "image1": {2: "height", 3: "width"},
-                     "conf": {1: "cells0", 2: "cells1"}, "feat_f0": {2: "fine_h", 3: "fine_w"},
+                     "feat_c0": {1: "cells0"}, "feat_c1": {1: "cells1"}, "feat_f0": {2: "fine_h", 3: "fine_w"},
                      "feat_f1": {2: "fine_h", 3: "fine_w"}})
         with atomic_output(paths["fine"]) as tmp:
             _export(_Fine(model), (ff0, ff1, b, i, j), tmp, ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"],
@@ -127,17 +137,23 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
     opts.log_severity_level = 3
     sc = ort.InferenceSession(str(paths["coarse"]), opts, providers=["CPUExecutionProvider"])
     sf = ort.InferenceSession(str(paths["fine"]), opts, providers=["CPUExecutionProvider"])
-    o_conf, o_f0, o_f1 = sc.run(None, {"image0": im0.numpy(), "image1": im1.numpy()})
+    o_c0, o_c1, o_f0, o_f1 = sc.run(None, {"image0": im0.numpy(), "image1": im1.numpy()})
+    temperature = float(model.config["match"]["temperature"])
+    o_conf = coarse_confidence_rows(CoarseFeatures(o_c0[0], o_c1[0], temperature))
     (o_exp,) = sf.run(None, {"feat_f0": ff0.numpy(), "feat_f1": ff1.numpy(), "b_ids": b.numpy(),
                              "i_ids": i.numpy(), "j_ids": j.numpy()})
-    diff = {"conf": float(np.abs(o_conf - conf.numpy()).max()), "feat_f": float(np.abs(o_f0 - ff0.numpy()).max()),
+    diff = {"feat_c": float(max(np.abs(o_c0 - fc0.numpy()).max(), np.abs(o_c1 - fc1.numpy()).max())),
+            "conf": float(np.abs(o_conf - conf[0].numpy()).max()), "feat_f": float(np.abs(o_f0 - ff0.numpy()).max()),
             "expec_f": float(np.abs(o_exp - expec.numpy()).max())}
     summary = config_summary(model)
     sidecar = {
-        "format": "nacmosaic-loftr-onnx", "version": 1, "name": model.config_name,
+        "format": "nacmosaic-loftr-onnx", "version": VERSION, "name": model.config_name,
         "config_name": model.config_name, "config": summary["config"], "parameters": summary["parameters"],
         "coarse": {"file": paths["coarse"].name, "sha256": sha256_file(paths["coarse"]),
-                   "inputs": ["image0", "image1"], "outputs": ["conf", "feat_f0", "feat_f1"]},
+                   "inputs": ["image0", "image1"], "outputs": COARSE_OUTPUTS},
+        "coarse_output": COARSE_OUTPUT_FEATURES,
+        # S = feat_c0 @ feat_c1^T / coarse_temperature (1/sqrt(C) is folded into the features)
+        "coarse_temperature": temperature,
         "fine": {"file": paths["fine"].name, "sha256": sha256_file(paths["fine"]),
                  "inputs": ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"], "outputs": ["expec_f"]},
         "coarse_stride": COARSE_STRIDE, "fine_stride": FINE_STRIDE, "fine_window": FINE_WINDOW,

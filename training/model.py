@@ -267,13 +267,16 @@ class LoFTRMatcher(nn.Module):
         if image0.shape != image1.shape:
             raise InputError(f"image0 {tuple(image0.shape)} and image1 {tuple(image1.shape)} differ in shape")
 
-    def forward_coarse(self, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Coarse stage.
+    def forward_coarse_features(self, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Coarse stage up to the matching features (what the ONNX coarse graph returns).
 
-        Returns ``conf`` (B, L, L) dual-softmax confidence between the row-major 1/8 cells of image0
-        (rows) and image1 (columns), L = H/8 * W/8, and ``feat_f0``, ``feat_f1`` (B, 2 Cf, H/2, W/2):
-        the fine feature map (first Cf channels) followed by the transformed coarse feature of the
-        covering coarse cell, projected to Cf (next Cf channels). :meth:`forward_fine` consumes them.
+        Returns ``feat_c0`` (B, L, C) and ``feat_c1`` (B, L, C): the transformed coarse features of
+        the row-major 1/8 cells of image0 and image1 (L = H/8 * W/8), already divided by
+        ``sqrt(C)``, so that the similarity is ``S = feat_c0 @ feat_c1^T / temperature`` with
+        ``temperature = config["match"]["temperature"]``; and ``feat_f0``, ``feat_f1``
+        (B, 2 Cf, H/2, W/2): the fine feature map (first Cf channels) followed by the transformed
+        coarse feature of the covering coarse cell, projected to Cf (next Cf channels).
+        :meth:`forward_fine` consumes them. No cell is masked: padding takes part in the softmax.
         """
         if not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
             self._check_images(image0, image1)
@@ -283,16 +286,28 @@ class LoFTRMatcher(nn.Module):
         hc, wc = feat_c.shape[2], feat_c.shape[3]
         tokens = feat_c.flatten(2).transpose(1, 2).contiguous()          # (2B, L, C), row-major cells
         t0, t1 = self.loftr_coarse(tokens[:b], tokens[b:])
-        c = t0.shape[2]
-        sim = torch.einsum("blc,bsc->bls", t0, t1) / (c * self.config["match"]["temperature"])
-        conf = F.softmax(sim, dim=1) * F.softmax(sim, dim=2)
         ctx = self.fine_preprocess.down_proj(torch.cat([t0, t1], dim=0))   # (2B, L, Cf)
         ctx = ctx.transpose(1, 2).reshape(2 * b, -1, hc, wc)
         ctx = ctx.repeat_interleave(COARSE_STRIDE // FINE_STRIDE, dim=2)
         ctx = ctx.repeat_interleave(COARSE_STRIDE // FINE_STRIDE, dim=3)
         ctx = ctx[..., : feat_f.shape[2], : feat_f.shape[3]]
         fine = torch.cat([feat_f, ctx], dim=1)
-        return conf, fine[:b], fine[b:]
+        # LoFTR divides the similarity by C * temperature; splitting sqrt(C) onto each side leaves
+        # the numpy glue a single scalar (the temperature) and keeps feature magnitudes moderate
+        scale = t0.shape[2] ** -0.5
+        return t0 * scale, t1 * scale, fine[:b], fine[b:]
+
+    def forward_coarse(self, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Coarse stage with the dual-softmax confidence (training and torch inference).
+
+        Returns ``conf`` (B, L, L) = softmax over image0 cells * softmax over image1 cells of
+        ``S = feat_c0 @ feat_c1^T / temperature`` (see :meth:`forward_coarse_features`; rows are
+        image0's row-major 1/8 cells, columns image1's), and ``feat_f0``, ``feat_f1``.
+        """
+        fc0, fc1, ff0, ff1 = self.forward_coarse_features(image0, image1)
+        sim = torch.einsum("blc,bsc->bls", fc0, fc1) / self.config["match"]["temperature"]
+        conf = F.softmax(sim, dim=1) * F.softmax(sim, dim=2)
+        return conf, ff0, ff1
 
     # ------------------------------------------------------------------ fine
     def _windows(self, feat: Tensor, b_ids: Tensor, ids: Tensor) -> Tensor:

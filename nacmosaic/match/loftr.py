@@ -2,21 +2,27 @@
 
 The exported model is two graphs described by a manifest (:mod:`nacmosaic.models`):
 
-- coarse: ``image0``, ``image1`` float32 (1, 1, H, W) in [0, 1] -> ``conf`` (1, L0, L1), the
-  dual-softmax confidence between the coarse cells (row-major, L = (H/8) * (W/8)), and the fine
-  feature maps ``feat_f0``, ``feat_f1`` (1, Cf, H/2, W/2) (any further outputs are passed on to the
-  fine graph by name);
+- coarse: ``image0``, ``image1`` float32 (1, 1, H, W) in [0, 1] -> ``feat_c0`` (1, L0, C),
+  ``feat_c1`` (1, L1, C), the matching features of the coarse cells (row-major, L = (H/8) * (W/8)),
+  and the fine feature maps ``feat_f0``, ``feat_f1`` (1, Cf, H/2, W/2) (any further outputs are
+  passed on to the fine graph by name). The manifest marks this with ``"coarse_output":
+  "features"`` and records ``coarse_temperature`` T: the similarity is ``S = feat_c0 feat_c1^T / T``
+  and ``conf = softmax(S, axis=0) * softmax(S, axis=1)`` (normalised over image0's cells times
+  over image1's), exactly as the model's ``forward_coarse``;
 - fine: the fine feature maps and the selected cell indices ``b_ids``, ``i_ids``, ``j_ids`` (M,) ->
   (M, 3): the expected sub-cell offset (dx, dy) in [-1, 1] half-window units and its std.
 
-Between them, numpy selects the coarse matches exactly as the model does: the first maximum of
+Between them, numpy computes the dual softmax in row chunks, never holding the L0 x L1 matrix
+(peak memory O(chunk * L1)): ``log conf_ij = 2 S_ij - lse_row_i - lse_col_j`` with the log-sum-exp
+of each row and column. It selects the coarse matches exactly as the model does: the first maximum of
 each confidence row, kept when it exceeds the threshold, is also its column's maximum (mutual
 nearest neighbour) and both cells lie at least ``border_rm`` cells inside their image.
 
 Preparation: any dtype is stretched to 8 bits (:func:`~nacmosaic.match.base.to_uint8`), each
 image is resized so its longest side is at most ``max_size`` with sides multiples of 8, and the
 two are zero-padded (bottom, right) to one shape, since the graphs take equal shapes; padded and
-masked cells never match.
+masked cells never match (as in the model, they take part in the softmax and the mutual-nearest
+test, and are dropped after it).
 
 Coordinates: coarse cell (c, r) sits at ``coarse_stride * (c, r) + coarse_offset`` pixels of the
 working image, (x, y) with (0, 0) the centre of the top-left pixel; the fine offset adds
@@ -29,6 +35,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +48,109 @@ from nacmosaic.models import ModelManifest, find_manifest, read_manifest
 
 log = logging.getLogger(__name__)
 
-_CONF_NAMES = ("conf", "conf_matrix", "confidence")
+#: manifest marker of a coarse graph that returns matching features (older exports returned the
+#: full confidence matrix, which needs gigabytes at 1024 px and is no longer accepted)
+COARSE_OUTPUT_FEATURES = "features"
+#: rows of the similarity matrix held at once: 1024 x 16384 float32 cells is 64 MB per temporary
+DEFAULT_CHUNK = 1024
+#: chunks processed at once (numpy's elementwise exp runs on one core and releases the GIL); peak
+#: memory of the dual softmax is about 3 * workers * chunk * L1 * 4 bytes
+DEFAULT_WORKERS = max(1, min(2, os.cpu_count() or 1))
+
+
+@dataclass(frozen=True)
+class CoarseFeatures:
+    """Matching features of one pair's coarse cells: ``feat0`` (L0, C), ``feat1`` (L1, C) float32,
+    rows are row-major cells; similarity ``S = feat0 @ feat1.T / temperature``."""
+
+    feat0: np.ndarray
+    feat1: np.ndarray
+    temperature: float
+
+
+def _similarity(coarse: CoarseFeatures, start: int, stop: int, dtype=np.float32) -> np.ndarray:
+    s = coarse.feat0[start:stop].astype(dtype, copy=False) @ coarse.feat1.astype(dtype, copy=False).T
+    s *= dtype(1.0 / coarse.temperature)
+    return s
+
+
+def _logsumexp(s: np.ndarray, axis: int, work: np.ndarray) -> np.ndarray:
+    # ``work`` (s's shape) is reused across calls: fresh chunk-sized arrays cost page faults
+    m = s.max(axis=axis)
+    np.subtract(s, np.expand_dims(m, axis), out=work)
+    np.exp(work, out=work)
+    return m.astype(np.float64) + np.log(work.sum(axis=axis, dtype=np.float64))
+
+
+def _map_chunks(fn, n_rows: int, chunk: int, workers: int):
+    """``fn(start, stop)`` for consecutive row chunks, results in chunk order (so the reductions
+    over chunks, and hence the results, do not depend on ``workers``)."""
+    if chunk < 1:
+        raise InputError(f"chunk {chunk} must be at least 1 row")
+    spans = [(k, min(k + chunk, n_rows)) for k in range(0, n_rows, chunk)]
+    if workers <= 1 or len(spans) < 2:
+        return [fn(a, b) for a, b in spans]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda span: fn(*span), spans))
+
+
+def dual_softmax_lse(coarse: CoarseFeatures, chunk: int = DEFAULT_CHUNK,
+                     workers: int = DEFAULT_WORKERS) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row and per-column log-sum-exp of the similarity, float64 (L0,) and (L1,), computed
+    ``chunk`` rows at a time (columns accumulated with ``logaddexp``)."""
+    def one(start, stop):
+        s = _similarity(coarse, start, stop)
+        work = np.empty_like(s)
+        return _logsumexp(s, 1, work), _logsumexp(s, 0, work)
+
+    parts = _map_chunks(one, coarse.feat0.shape[0], chunk, workers)
+    lse_col = np.full(coarse.feat1.shape[0], -np.inf, np.float64)
+    for _, col in parts:
+        np.logaddexp(lse_col, col, out=lse_col)
+    return np.concatenate([row for row, _ in parts]), lse_col
+
+
+def _log_conf(coarse: CoarseFeatures, start: int, stop: int, lse_row: np.ndarray, lse_col: np.ndarray,
+              dtype=np.float32):
+    # conf = softmax over image0 cells (lse_col) * softmax over image1 cells (lse_row) of one S;
+    # the two log-softmax terms are formed separately, each <= 0, to keep the rounding at S's
+    s = _similarity(coarse, start, stop, dtype)
+    a = s - lse_row[start:stop, None].astype(dtype)
+    np.subtract(s, lse_col[None, :].astype(dtype), out=s)
+    np.add(s, a, out=s)
+    return s
+
+
+def coarse_confidence_rows(coarse: CoarseFeatures, rows=None, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+    """Dual-softmax confidence (len(rows), L1), float64, for image0 cells ``rows`` (int array), or
+    the full (L0, L1) matrix when ``rows`` is None (small grids only: that is L0 * L1 floats)."""
+    lse_row, lse_col = dual_softmax_lse(coarse, chunk)
+    if rows is None:
+        rows = np.arange(coarse.feat0.shape[0])
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    sub = CoarseFeatures(coarse.feat0[rows], coarse.feat1, coarse.temperature)
+    # few rows: float64 costs nothing and reports the confidence to the accuracy of the lse
+    return np.concatenate([np.exp(_log_conf(sub, k, k + chunk, lse_row[rows], lse_col, np.float64))
+                           for k in range(0, len(rows), chunk)] or [np.zeros((0, len(lse_col)))])
+
+
+def dual_softmax_best(coarse: CoarseFeatures, chunk: int = DEFAULT_CHUNK, workers: int = DEFAULT_WORKERS):
+    """Row maxima of the dual-softmax confidence without the full matrix: ``(j_best (L0,) int64,
+    row_max (L0,), col_max (L1,))``, the maxima as log confidence (float32). ``j_best`` is the first
+    maximal column of each row, as ``torch.max``."""
+    lse_row, lse_col = dual_softmax_lse(coarse, chunk, workers)
+
+    def one(start, stop):
+        lc = _log_conf(coarse, start, stop, lse_row, lse_col)
+        j = lc.argmax(axis=1)
+        return j, lc[np.arange(len(j)), j], lc.max(axis=0)
+
+    parts = _map_chunks(one, coarse.feat0.shape[0], chunk, workers)
+    col_max = np.full(coarse.feat1.shape[0], -np.inf, np.float32)
+    for _, _, col in parts:
+        np.maximum(col_max, col, out=col_max)
+    return (np.concatenate([j for j, _, _ in parts]).astype(np.int64),
+            np.concatenate([r for _, r, _ in parts]), col_max)
 
 
 def working_size(height: int, width: int, max_size: int, stride: int = 8) -> tuple[int, int]:
@@ -79,8 +188,30 @@ def select_coarse_matches(conf: np.ndarray, grid0: tuple[int, int], grid1: tuple
         raise ModelError(f"coarse confidence of shape {conf.shape} does not fit grids {grid0} and {grid1}")
     j_best = conf.argmax(axis=1)
     row_max = conf[np.arange(l0), j_best]
-    col_max = conf.max(axis=0)
-    keep = (row_max > max(float(threshold), 0.0)) & (col_max[j_best] == row_max)
+    return _select(j_best, row_max, conf.max(axis=0), row_max, grid0, grid1, max(float(threshold), 0.0), border_rm,
+                   valid0, valid1, extent0, extent1)
+
+
+def select_matches_from_features(coarse: CoarseFeatures, grid0: tuple[int, int], grid1: tuple[int, int],
+                                 threshold: float, border_rm: int,
+                                 valid0: np.ndarray | None = None, valid1: np.ndarray | None = None,
+                                 extent0: tuple[int, int] | None = None, extent1: tuple[int, int] | None = None,
+                                 chunk: int = DEFAULT_CHUNK):
+    """:func:`select_coarse_matches` on the confidence implied by ``coarse`` features, computed
+    ``chunk`` rows at a time (memory O(chunk * L1)). Mutuality is tested on the log confidence, so
+    two cells whose confidences differ only below float32 resolution stay distinct."""
+    l0, l1 = coarse.feat0.shape[0], coarse.feat1.shape[0]
+    if l0 != grid0[0] * grid0[1] or l1 != grid1[0] * grid1[1]:
+        raise ModelError(f"coarse features of {l0} and {l1} cells do not fit grids {grid0} and {grid1}")
+    j_best, row_max, col_max = dual_softmax_best(coarse, chunk)
+    return _select(j_best, row_max, col_max, np.exp(row_max.astype(np.float64)), grid0, grid1,
+                   np.log(threshold) if threshold > 0 else -np.inf, border_rm, valid0, valid1, extent0, extent1)
+
+
+def _select(j_best, row_max, col_max, row_conf, grid0, grid1, threshold, border_rm, valid0, valid1, extent0, extent1):
+    # ``threshold`` is in the units of row_max (confidence or log confidence); ``row_conf`` is
+    # what the matches report
+    keep = (row_max > threshold) & (col_max[j_best] == row_max)
     keep &= _off_border(grid0, border_rm, extent0)
     keep &= _off_border(grid1, border_rm, extent1)[j_best]
     if valid0 is not None:
@@ -88,7 +219,7 @@ def select_coarse_matches(conf: np.ndarray, grid0: tuple[int, int], grid1: tuple
     if valid1 is not None:
         keep &= np.asarray(valid1, bool).reshape(-1)[j_best]
     i_ids = np.nonzero(keep)[0].astype(np.int64)
-    return i_ids, j_best[i_ids].astype(np.int64), row_max[i_ids]
+    return i_ids, j_best[i_ids].astype(np.int64), row_conf[i_ids]
 
 
 def _off_border(grid: tuple[int, int], border: int, extent: tuple[int, int] | None = None) -> np.ndarray:
@@ -178,7 +309,7 @@ class LoftrPipeline:
     """The model-independent part of LoFTR inference: prepare images, pick coarse matches in numpy,
     turn cells + fine offsets into pixels. Subclasses supply the two network stages:
 
-    - ``_run_coarse(t0, t1) -> (conf (L, L) ndarray, state)``;
+    - ``_run_coarse(t0, t1) -> (CoarseFeatures, state)``;
     - ``_run_fine(state, i_ids, j_ids) -> (M, 3) ndarray`` of (dx, dy, std).
     """
 
@@ -188,6 +319,7 @@ class LoftrPipeline:
     fine_window = 5
     coarse_offset = 0.0
     fixed_hw: tuple[int, int] | None = None  # set by graphs exported with static input shapes
+    chunk = DEFAULT_CHUNK  # similarity rows held at once by the numpy dual softmax
 
     def __init__(self, max_size: int, threshold: float, border_rm: int) -> None:
         self.max_size = int(max_size)
@@ -210,26 +342,31 @@ class LoftrPipeline:
         cols = np.clip(np.round(np.arange(grid[1]) * stride + off).astype(int), 0, valid.shape[1] - 1)
         return valid[np.ix_(rows, cols)].reshape(-1)
 
-    def coarse_confidence(self, pair: PreparedPair) -> np.ndarray:
-        """(L, L) dual-softmax confidence of a prepared pair (rows: image0 cells, row-major over
-        ``pair.grid``)."""
-        return self._run_coarse(pair.tensor0, pair.tensor1)[0]
+    def coarse_confidence(self, pair: PreparedPair, rows=None) -> np.ndarray:
+        """Dual-softmax confidence of a prepared pair for image0 cells ``rows`` (int or int array,
+        row-major over ``pair.grid``): (L,) for one int, (len(rows), L) for an array, the full
+        (L, L) matrix for None (small grids only)."""
+        coarse = self._run_coarse(pair.tensor0, pair.tensor1)[0]
+        if rows is None:
+            return coarse_confidence_rows(coarse, None, self.chunk)
+        conf = coarse_confidence_rows(coarse, np.atleast_1d(rows), self.chunk)
+        return conf[0] if np.ndim(rows) == 0 else conf
 
-    def coarse_matches(self, pair: PreparedPair, conf: np.ndarray):
+    def coarse_matches(self, pair: PreparedPair, coarse: CoarseFeatures):
         """(i_ids, j_ids, confidence) of the coarse matches of a prepared pair."""
         grid = pair.grid
-        return select_coarse_matches(conf, grid, grid, self.threshold, self.border_rm,
+        return select_matches_from_features(coarse, grid, grid, self.threshold, self.border_rm,
                                      self._cell_valid(pair.valid0, grid), self._cell_valid(pair.valid1, grid),
-                                     extent0=pair.extent0, extent1=pair.extent1)
+                                            extent0=pair.extent0, extent1=pair.extent1, chunk=self.chunk)
 
     def match(self, image0, image1, mask0=None, mask1=None) -> Matches:
         """Match two single-band images of any dtype; points in the inputs' full-resolution pixels,
         (x, y) with (0, 0) the centre of the top-left pixel."""
         t_start = time.perf_counter()
         pair = prepare_pair(image0, image1, mask0, mask1, self.max_size, self.coarse_stride, self.fixed_hw)
-        conf, state = self._run_coarse(pair.tensor0, pair.tensor1)
+        coarse, state = self._run_coarse(pair.tensor0, pair.tensor1)
         t_coarse = time.perf_counter()
-        i_ids, j_ids, mconf = self.coarse_matches(pair, conf)
+        i_ids, j_ids, mconf = self.coarse_matches(pair, coarse)
         info = {"coarse_matches": int(len(i_ids)), "working_shape": tuple(pair.tensor0.shape[2:])}
         if len(i_ids) == 0:
             info.update(seconds=time.perf_counter() - t_start, seconds_coarse=t_coarse - t_start)
@@ -281,8 +418,17 @@ class LoftrOnnxMatcher(LoftrPipeline):
         self._coarse_in = [i.name for i in self._coarse.get_inputs()]
         self._coarse_out = [o.name for o in self._coarse.get_outputs()]
         self._fine_inputs = {i.name: i.type for i in self._fine.get_inputs()}
-        if len(self._coarse_in) != 2 or len(self._coarse_out) < 3:
-            raise ModelError(f"{m.coarse}: expected a coarse graph with 2 inputs and at least 3 outputs")
+        if m.meta.get("coarse_output") != COARSE_OUTPUT_FEATURES:
+            raise ModelError(f"{m.path}: model exported in the old format (coarse graph returns the full "
+                             "confidence matrix); re-export it with `nacmosaic export CHECKPOINT -o STEM`")
+        try:
+            self.temperature = float(m.meta["coarse_temperature"])
+        except (KeyError, TypeError, ValueError):
+            raise ModelError(f"{m.path}: manifest lacks a numeric coarse_temperature") from None
+        if not self.temperature > 0:
+            raise ModelError(f"{m.path}: coarse_temperature {self.temperature} must be positive")
+        if len(self._coarse_in) != 2 or len(self._coarse_out) < 4:
+            raise ModelError(f"{m.coarse}: expected a coarse graph with 2 inputs and at least 4 outputs")
         # A graph exported with static shapes only runs at that size; resize both images to it.
         shape = self._coarse.get_inputs()[0].shape
         if len(shape) == 4 and all(isinstance(d, int) and d > 0 for d in shape[2:]):
@@ -298,15 +444,16 @@ class LoftrOnnxMatcher(LoftrPipeline):
     def _run_coarse(self, t0, t1):
         outs = self._coarse.run(None, {self._coarse_in[0]: t0, self._coarse_in[1]: t1})
         state = dict(zip(self._coarse_out, outs))
-        conf_name = next((n for n in _CONF_NAMES if n in state), self._coarse_out[0])
-        # Graphs that name their fine maps differently still feed the fine graph by position.
-        for k, canonical in enumerate(("feat_f0", "feat_f1")):
+        # Graphs that name their outputs differently still work by position.
+        for k, canonical in enumerate(("feat_c0", "feat_c1", "feat_f0", "feat_f1")):
             if canonical not in state:
-                state[canonical] = outs[k + 1]
-        conf = state[conf_name]
-        if conf.ndim != 3 or conf.shape[0] != 1:
-            raise ModelError(f"{self.manifest.coarse}: coarse graph returned confidence of shape {conf.shape}")
-        return conf[0], state
+                state[canonical] = outs[k]
+        f0, f1 = state.pop("feat_c0"), state.pop("feat_c1")
+        if f0.ndim != 3 or f0.shape[0] != 1 or f1.ndim != 3 or f1.shape[0] != 1 or f0.shape[2] != f1.shape[2]:
+            raise ModelError(f"{self.manifest.coarse}: coarse graph returned features of shapes {f0.shape}, {f1.shape}")
+        coarse = CoarseFeatures(np.ascontiguousarray(f0[0], np.float32), np.ascontiguousarray(f1[0], np.float32),
+                                self.temperature)
+        return coarse, state
 
     def _run_fine(self, state, i_ids, j_ids):
         ids = {"b_ids": np.zeros_like(i_ids), "i_ids": i_ids, "j_ids": j_ids}
