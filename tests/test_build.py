@@ -516,3 +516,39 @@ def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path)
     step = SCENE.frame_width * (1 - SCENE.overlap_x)
     assert rows["bare_B.tif"]["shift_px"]["x"] == pytest.approx(step, abs=0.3)
     assert rows["bare_B.tif"]["shift_px"]["y"] == pytest.approx(0.0, abs=0.3)
+
+
+def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
+    """The README's main job: all six committed samples (suns 0-180 deg apart) register with the
+    bundled learned matcher, and every frame lands near its true position. Measured with the
+    shipped weights: 0.34-0.60 px RMS per frame (the issue's 0.5 px target is not yet met by D, E
+    and F; the bound here guards against regressions). SIFT leaves the bottom row unregistered."""
+    from nacmosaic.errors import NacMosaicError
+    from nacmosaic.match.base import get_matcher
+
+    try:
+        get_matcher("loftr")
+    except NacMosaicError as err:
+        pytest.skip(f"learned matcher not installed: {err}")
+    truth = json.loads((SAMPLES / "truth.json").read_text())
+    out = tmp_path / "mosaic.tif"
+    result = _invoke(["build", *sorted((SAMPLES / "frames").glob("*.tif")), "-o", out])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "mosaic.report.json").read_text())
+    assert report["matcher"] == "loftr"
+    offset = _truth_offset(truth, report)
+    by_name = {f["name"]: f for f in report["frames"]}
+    width, height = truth["config"]["frame_width"], truth["config"]["frame_height"]
+    xs, ys = np.meshgrid(np.linspace(0, width, 9), np.linspace(0, height, 9))
+    pts = np.stack([xs.ravel(), ys.ravel()], 1)
+    pixel = truth["config"]["pixel_size"]
+    for rec in truth["frames"]:
+        row = by_name[rec["file"]]
+        assert row["status"] == "registered", (rec["file"], report["pairs"])
+        final, true = Affine(*row["transform"]), Affine(*rec["true_transform"])
+        got = np.array([final * tuple(p) for p in pts])
+        want = np.array([true * tuple(p) for p in pts]) + offset
+        rms_px = float(np.sqrt(np.mean(np.sum((got - want) ** 2, axis=1)))) / pixel
+        assert rms_px < 0.75, f"{rec['file']}: RMS {rms_px:.2f} px from the truth"
+    wide = [p for p in report["pairs"] if p["accepted"] and p["sun_azimuth_difference_deg"] >= 144]
+    assert wide, "no pair with >= 144 deg azimuth difference was accepted"
