@@ -19,9 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from nacmosaic.errors import InputError
-from synth.render import (Sun, _check_albedo, _check_heights, _check_photometry, _check_sensor,
-                          bounce_field, cast_shadow_mask, cos_incidence, default_exposure,
-                          quantise, reflectance, surface_normals)
+from synth.render import (Sun, _check_heights, bounce_field, cast_shadow_mask, check_render_inputs,
+                          cos_incidence, default_exposure, quantise, reflectance, surface_normals)
 
 #: Block sizes (DEM pixels) of the max-height pyramid used to skip empty space along rays.
 _BLOCKS = (4, 16, 64, 256)
@@ -334,12 +333,8 @@ def render_perspective(heights, pixel_size, camera, sun, photometry="lunar_lambe
     :func:`raycast` returned for this DEM and camera, to skip casting the rays again when one
     pose is rendered under several suns.
     """
-    h, ps = _check_heights(heights, pixel_size)
-    if not isinstance(sun, Sun):
-        raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
-    _check_photometry(photometry)
-    _check_sensor(float(bounce), float(gain), float(noise_std), dtype, exposure, photons_full_scale)
-    alb = _check_albedo(albedo, h.shape)
+    h, ps, alb = check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, noise_std, dtype,
+                                     exposure, photons_full_scale, albedo)
     if hits is None:
         depth, points = raycast(h, ps, camera)
     else:

@@ -320,6 +320,18 @@ class OrthoRender:
     exposure: float = field(default=1.0)
 
 
+def check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, noise_std, dtype, exposure,
+                        photons_full_scale, albedo):
+    """Validate the inputs every renderer shares; returns ``(heights float, pixel_size, albedo)``.
+    Raises :class:`InputError` naming the bad option."""
+    h, ps = _check_heights(heights, pixel_size)
+    if not isinstance(sun, Sun):
+        raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
+    _check_photometry(photometry)
+    _check_sensor(float(bounce), float(gain), float(noise_std), dtype, exposure, photons_full_scale)
+    return h, ps, _check_albedo(albedo, h.shape)
+
+
 def render_ortho(heights, pixel_size, sun: Sun, photometry="lunar_lambert", shadows=True,
                  bounce=0.0, albedo=None, gain=1.0, noise_std=0.0, dtype="uint8", exposure=None,
                  seed=None, photons_full_scale=None) -> OrthoRender:
@@ -331,12 +343,8 @@ def render_ortho(heights, pixel_size, sun: Sun, photometry="lunar_lambert", shad
     optional (H, W) multiplier, ``exposure`` the radiance mapped to full scale (None:
     :func:`default_exposure`). Sensor parameters as in :func:`quantise`.
     """
-    h, ps = _check_heights(heights, pixel_size)
-    if not isinstance(sun, Sun):
-        raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
-    _check_photometry(photometry)
-    _check_sensor(float(bounce), float(gain), float(noise_std), dtype, exposure, photons_full_scale)
-    alb = _check_albedo(albedo, h.shape)
+    h, ps, alb = check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, noise_std, dtype,
+                                     exposure, photons_full_scale, albedo)
     n = surface_normals(h, ps)
     cos_i = cos_incidence(n, sun)
     direct = _direct_nadir(n, sun, photometry, alb, cos_i)
