@@ -28,10 +28,11 @@ from nacmosaic.compose import (ComposeConfig, Placement, compose, corrected_bbox
                                write_cog)
 from nacmosaic.errors import InputError, NacMosaicError, RegistrationError
 from nacmosaic.frames import Frame, FrameStats, frame_stats, open_frame, open_frames
-from nacmosaic.geometry import NO_OVERLAP, PairResult, RegistrationConfig, apply, check_model, register_pair, warp_to_grid
+from nacmosaic.geometry import (NO_OVERLAP, PairResult, RegistrationConfig, apply, check_model, register_pair,
+                                residuals, warp_to_grid)
 from nacmosaic.overlap import MosaicGrid, connected_groups, footprint, isolated_frames, mosaic_grid, overlap_pairs
 from nacmosaic.progress import track
-from nacmosaic.report import draw_matches, preview_path, report_path, write_json, write_picture, write_preview
+from nacmosaic.report import preview_path, report_path, write_json, write_preview
 
 log = logging.getLogger(__name__)
 
@@ -234,7 +235,11 @@ def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transform
 
 
 def write_match_pictures(frames, grid, results, directory: Path) -> int:
-    """One side-by-side picture per pair of its accepted inliers (or of nothing, if rejected)."""
+    """One side-by-side picture per pair of its accepted inliers (or of nothing, if rejected),
+    lines coloured by their residual under the pair's final transform (red = 0, blue >= 2 px)."""
+    from nacmosaic.match.base import Matches
+    from nacmosaic.match.plot import write_match_plot
+
     directory.mkdir(parents=True, exist_ok=True)
     n = 0
     for r in track(results, "match pictures", len(results)):
@@ -246,11 +251,16 @@ def write_match_pictures(frames, grid, results, directory: Path) -> int:
         a = warp_to_grid(frames[r.i], grid, col0, row0, ww, wh, dec)
         b = warp_to_grid(frames[r.j], grid, col0, row0, ww, wh, dec)
         to_work = lambda p: (p - [col0, row0] + 0.5) / dec - 0.5  # noqa: E731
-        pi, pj = (to_work(r.points_i), to_work(r.points_j)) if r.accepted else (np.zeros((0, 2)),) * 2
+        if r.accepted:
+            score = np.clip(1.0 - residuals(r.h, r.points_i, r.points_j) / 2.0, 0.0, 1.0)
+            matches = Matches(to_work(r.points_i), to_work(r.points_j), score)
+        else:
+            matches = Matches.empty()
         title = (f"{frames[r.i].path.stem} - {frames[r.j].path.stem}: "
-                 + (f"{r.inliers} inliers, RMS {r.rms:.2f} px" if r.accepted else f"rejected ({r.reason})"))
-        pic = draw_matches(np.where(a.valid, a.values, 0), np.where(b.valid, b.values, 0), pi, pj, title)
-        write_picture(directory / f"{frames[r.i].path.stem}__{frames[r.j].path.stem}.png", pic)
+                 + (f"{r.inliers} inliers, RMS {r.rms:.2f} px (colour = residual 2 .. 0 px)" if r.accepted
+                    else f"rejected ({r.reason})"))
+        write_match_plot(directory / f"{frames[r.i].path.stem}__{frames[r.j].path.stem}.png",
+                         np.where(a.valid, a.values, 0), np.where(b.valid, b.values, 0), matches, title=title)
         n += 1
     return n
 

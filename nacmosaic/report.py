@@ -8,7 +8,6 @@ import json
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 import rasterio
 from rasterio.enums import Resampling
@@ -69,35 +68,3 @@ def write_preview(mosaic: Path, path: Path, max_side: int = 1024) -> None:
         Image.fromarray(rgba, "RGBA").save(tmp, format="PNG")
 
 
-def draw_matches(image0: np.ndarray, image1: np.ndarray, points0: np.ndarray, points1: np.ndarray,
-                 title: str = "", max_lines: int = 200) -> np.ndarray:
-    """Side-by-side RGB picture of two images with lines between matched (x, y) points
-    (pixel-centre coordinates of each image)."""
-    a, b = to_uint8(image0), to_uint8(image1)
-    h = max(a.shape[0], b.shape[0])
-    gap = 8
-    canvas = np.zeros((h, a.shape[1] + gap + b.shape[1], 3), np.uint8)
-    canvas[:a.shape[0], :a.shape[1]] = a[..., None]
-    canvas[:b.shape[0], a.shape[1] + gap:] = b[..., None]
-    off = a.shape[1] + gap
-    n = len(points0)
-    step = max(1, int(math.ceil(n / max_lines)))
-    rng = np.random.default_rng(0)
-    for k in range(0, n, step):
-        colour = tuple(int(c) for c in rng.integers(80, 256, 3))
-        p = (int(round(points0[k][0])), int(round(points0[k][1])))
-        q = (int(round(points1[k][0])) + off, int(round(points1[k][1])))
-        cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
-        cv2.circle(canvas, p, 2, colour, -1)
-        cv2.circle(canvas, q, 2, colour, -1)
-    if title:
-        cv2.putText(canvas, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
-    return canvas
-
-
-def write_picture(path: Path, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 array as PNG."""
-    from PIL import Image
-
-    with atomic_output(path) as tmp:
-        Image.fromarray(rgb, "RGB").save(tmp, format="PNG")
