@@ -79,14 +79,22 @@ def render_cmd(
     typer.echo(f"wrote {out}")
 
 
+# The DEM source options shared by the dataset commands (a file, or a procedural DEM to generate).
+_DEM_FILE = typer.Option(None, "--dem", help="DEM file; default: generate one of --size.")
+_DEM_SIZE = typer.Option(None, "--size", help="Generated DEM size, N or WIDTHxHEIGHT (default 2048).")
+_DEM_PIXEL_SIZE = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel.")
+_DEM_PRESET = typer.Option("highlands", "--preset", help="Generated DEM preset.")
+_DEM_SEED = typer.Option(0, "--dem-seed", help="Generated DEM seed (another seed = an unseen map).")
+
+
 @synth_app.command("ortho-pairs")
 def ortho_pairs_cmd(
     out: Path = typer.Option(..., "--out", help="Dataset directory (created; rerun to resume)."),
-    dem: Optional[Path] = typer.Option(None, "--dem", help="DEM file; default: generate one of --size."),
-    size: Optional[str] = typer.Option(None, "--size", help="Generated DEM size, N or WIDTHxHEIGHT (default 2048)."),
-    pixel_size: float = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel."),
-    preset: str = typer.Option("highlands", "--preset", help="Generated DEM preset."),
-    dem_seed: int = typer.Option(0, "--dem-seed", help="Generated DEM seed (another seed = an unseen map)."),
+    dem: Optional[Path] = _DEM_FILE,
+    size: Optional[str] = _DEM_SIZE,
+    pixel_size: float = _DEM_PIXEL_SIZE,
+    preset: str = _DEM_PRESET,
+    dem_seed: int = _DEM_SEED,
     seed: int = typer.Option(0, "--seed", help="Pair sampling seed."),
     pairs: int = typer.Option(1000, "--pairs", help="Number of pairs."),
     window: str = typer.Option("640x480", "--window", help="Window WIDTHxHEIGHT pixels."),
@@ -112,11 +120,11 @@ def ortho_pairs_cmd(
 def persp_pairs_cmd(
     out: Path = typer.Option(..., "--out", help="Dataset directory (created; rerun to resume)."),
     set_name: str = typer.Option("A", "--set", help="A: pitch/roll 0-15 deg; B: 0-45 deg."),
-    dem: Optional[Path] = typer.Option(None, "--dem", help="DEM file; default: generate one of --size."),
-    size: Optional[str] = typer.Option(None, "--size", help="Generated DEM size, N or WIDTHxHEIGHT (default 2048)."),
-    pixel_size: float = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel."),
-    preset: str = typer.Option("highlands", "--preset", help="Generated DEM preset."),
-    dem_seed: int = typer.Option(0, "--dem-seed", help="Generated DEM seed (another seed = an unseen map)."),
+    dem: Optional[Path] = _DEM_FILE,
+    size: Optional[str] = _DEM_SIZE,
+    pixel_size: float = _DEM_PIXEL_SIZE,
+    preset: str = _DEM_PRESET,
+    dem_seed: int = _DEM_SEED,
     seed: int = typer.Option(0, "--seed", help="Camera sampling seed."),
     cams: int = typer.Option(10, "--cams", help="Number of cam0 positions (24 frames each)."),
     image_size: str = typer.Option("640x480", "--image-size", help="Camera image WIDTHxHEIGHT pixels."),
