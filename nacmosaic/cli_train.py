@@ -48,6 +48,8 @@ def register(app: typer.Typer) -> None:
         time_budget: Optional[float] = typer.Option(None, "--time-budget", help="Wall minutes for the whole run: "
                                                     "LR schedule and curriculum end when it is spent."),
         fine_start: int = typer.Option(0, "--fine-start", help="Step from which the fine loss counts."),
+        fine_ce_weight: float = typer.Option(0.0, "--fine-ce-weight", help="Weight of the fine heat-map "
+                                             "cross-entropy against the target's bilinear weights (0 = off)."),
         curriculum_steps: int = typer.Option(0, "--curriculum-steps", help="Widen the sun azimuth difference "
                                              "of pairs from 30 to 180 deg over this many steps (0 = off)."),
         train_seeds: str = typer.Option("1,2,3,4", "--train-seeds", help="Procedural DEM seeds of the pool."),
@@ -64,6 +66,7 @@ def register(app: typer.Typer) -> None:
                               resume=resume, seed=seed, crop=crop, threads=threads, warmup=warmup,
                               val_every=val_every, ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes,
                               max_minutes=max_minutes, time_budget_min=time_budget, fine_start=fine_start,
+                              fine_ce_weight=fine_ce_weight,
                               curriculum_steps=curriculum_steps,
                               train_seeds=_parse_seeds(train_seeds), val_seed=val_seed, dem_size=dem_size,
                               val_pairs=val_pairs, val_crop=val_crop)

@@ -83,3 +83,54 @@ def test_total_loss_combines_parts():
     assert parts["coarse"] == pytest.approx(0.0155357, rel=1e-4)
     assert parts["fine"] == pytest.approx(0.05, rel=1e-5)
     assert float(total) == pytest.approx(parts["coarse"] + 2.0 * 0.05, rel=1e-5)
+
+
+def test_bilinear_window_target_sums_to_one_and_has_the_target_as_expectation():
+    from training.losses import bilinear_window_target
+    from training.model import fine_grid
+
+    target = torch.tensor([[0.0, 0.0], [0.3, -0.7], [-0.99, 0.51], [0.5, 0.5]])
+    q = bilinear_window_target(target, 5)
+    assert q.shape == (4, 25)
+    assert torch.allclose(q.sum(1), torch.ones(4))
+    assert torch.allclose(q @ fine_grid(q), target, atol=1e-6)
+    # an offset on a grid cell is one-hot: (0.5, 0.5) is cell (row 3, col 3)
+    assert float(q[3, 3 * 5 + 3]) == pytest.approx(1.0)
+    assert int((q[1] > 0).sum()) == 4
+
+
+def test_fine_heat_ce_is_smallest_for_the_bilinear_heat_and_pulls_a_flat_heat_to_the_target():
+    from training.losses import bilinear_window_target, fine_heat_ce_loss
+    from training.model import fine_expectation
+
+    target = torch.tensor([[0.3, -0.7]])
+    q = bilinear_window_target(target, 5)
+    ideal = torch.log(q.clamp_min(1e-12))
+    flat = torch.zeros(1, 25, requires_grad=True)
+    assert float(fine_heat_ce_loss(ideal, target)) < float(fine_heat_ce_loss(flat.detach(), target))
+    opt = torch.optim.SGD([flat], lr=5.0)
+    for _ in range(200):
+        opt.zero_grad()
+        fine_heat_ce_loss(flat, target).backward()
+        opt.step()
+    assert torch.allclose(fine_expectation(flat.detach())[:, :2], target, atol=0.02)
+    # targets on or beyond the window edge are ignored; none left -> 0
+    assert float(fine_heat_ce_loss(torch.zeros(1, 25), torch.tensor([[1.0, 0.0]]))) == 0.0
+    with pytest.raises(InputError):
+        fine_heat_ce_loss(torch.zeros(2, 24), torch.zeros(2, 2))
+
+
+def test_loftr_loss_adds_the_weighted_heat_term_only_when_asked():
+    conf = torch.full((1, 4, 4), 0.1)
+    gt = torch.zeros(1, 4, 4, dtype=torch.bool)
+    gt[0, 0, 0] = True
+    logits = torch.zeros(2, 25)
+    from training.model import fine_expectation
+    expec = fine_expectation(logits)
+    target = torch.tensor([[0.2, 0.1], [-0.4, 0.6]])
+    base, parts0 = loftr_loss(conf, gt, expec, target, LossConfig())
+    total, parts = loftr_loss(conf, gt, expec, target, LossConfig(fine_ce_weight=0.5), fine_logits=logits)
+    assert "fine_ce" not in parts0 and parts["fine_ce"] > 0
+    assert float(total) == pytest.approx(float(base) + 0.5 * parts["fine_ce"], rel=1e-6)
+    with pytest.raises(InputError):
+        loftr_loss(conf, gt, expec, target, LossConfig(fine_ce_weight=0.5))

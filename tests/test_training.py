@@ -205,3 +205,49 @@ def test_dataset_pairs_agree_with_the_dataset_correspondences(tmp_path):
         assert np.array_equal(ok, inside)
         checked += int(inside.sum())
     assert checked > 0
+
+
+def test_black_level_augmentation_lifts_shadows_and_keeps_white():
+    import numpy as np
+
+    from training.data import AugmentConfig, augment_image
+
+    image = np.array([[0.0, 0.5, 1.0]], np.float32)
+    only_black = AugmentConfig(black_level=(0.05, 0.1), black_level_prob=1.0, gain=(1.0, 1.0), gamma=(1.0, 1.0),
+                               blur_prob=0.0, noise_std=(0.0, 0.0))
+    out = augment_image(image, np.random.default_rng(0), only_black)
+    assert 0.05 <= out[0, 0] <= 0.1 and out[0, 2] == pytest.approx(1.0)
+    assert out[0, 1] == pytest.approx(out[0, 0] + (1 - out[0, 0]) * 0.5)
+    off = AugmentConfig(black_level_prob=0.0, gain=(1.0, 1.0), gamma=(1.0, 1.0), blur_prob=0.0,
+                        noise_std=(0.0, 0.0))
+    assert np.array_equal(augment_image(image, np.random.default_rng(0), off), image)
+
+
+def test_fine_heat_loss_trains_and_is_logged(tmp_path, pool):
+    from training.losses import LossConfig
+
+    source, val = pool
+    run = tmp_path / "run"
+    train(_cfg(run, 10, loss=LossConfig(fine_ce_weight=0.5)), source=source, val_pairs=val)
+    with open(run / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(float(r["fine_ce"]) > 0 for r in rows)
+    with pytest.raises(Exception, match="fine-ce-weight"):
+        TrainConfig(out=str(tmp_path / "bad"), model="tiny", loss=LossConfig(fine_ce_weight=-1.0)).validate()
+
+
+def test_training_scalars_go_to_tensorboard_when_it_is_installed(tmp_path, pool):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    source, val = pool
+    run = tmp_path / "run"
+    train(_cfg(run, 20, val_every=10), source=source, val_pairs=val)
+    acc = EventAccumulator(str(run / "tensorboard"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert {"train/loss", "train/coarse", "train/lr", "val/ra5"} <= set(tags)
+    assert [e.step for e in acc.Scalars("val/ra5")] == [10, 20]
+    with open(run / "log.csv") as f:
+        logged = [float(r["loss"]) for r in csv.DictReader(f)]
+    assert [round(e.value, 5) for e in acc.Scalars("train/loss")] == pytest.approx(logged, abs=1e-5)

@@ -37,10 +37,19 @@ PointMap = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Photometric augmentation applied independently to each image of a pair: gain (multiplier),
-    gamma (exponent on [0, 1] values), Gaussian blur (sigma in pixels, with probability
-    ``blur_prob``) and additive Gaussian noise (std in [0, 1] units)."""
+    """Photometric augmentation applied independently to each image of a pair: a black level
+    (``v -> o + (1 - o) v`` with ``o`` drawn from ``black_level``, with probability
+    ``black_level_prob``), gain (multiplier), gamma (exponent on [0, 1] values), Gaussian blur
+    (sigma in pixels, with probability ``blur_prob``) and additive Gaussian noise (std in [0, 1]
+    units).
 
+    Why the black level: rendered shadows are exactly 0, real ones are not (scattered light,
+    noise floor, a resampling kernel's undershoot lifting the stretch), and a model that never saw
+    grey shadows matched them poorly (a bicubic-resampled crop against an unresampled one lost
+    three quarters of its matches)."""
+
+    black_level: tuple[float, float] = (0.0, 0.1)
+    black_level_prob: float = 0.5
     gain: tuple[float, float] = (0.6, 2.0)
     gamma: tuple[float, float] = (0.7, 1.4)
     blur_sigma: tuple[float, float] = (0.3, 1.2)
@@ -143,7 +152,11 @@ def augment_image(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfi
     """Photometric augmentation of one float32 [0, 1] image (see :class:`AugmentConfig`)."""
     if cfg is None:
         return image
-    out = image * np.float32(rng.uniform(*cfg.gain))
+    out = image
+    if rng.random() < cfg.black_level_prob:
+        o = np.float32(rng.uniform(*cfg.black_level))
+        out = o + (np.float32(1.0) - o) * out
+    out = out * np.float32(rng.uniform(*cfg.gain))
     np.clip(out, 0.0, 1.0, out=out)
     out = out ** np.float32(rng.uniform(*cfg.gamma))
     if rng.random() < cfg.blur_prob:

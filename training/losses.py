@@ -1,5 +1,13 @@
 """LoFTR losses: focal loss on the coarse dual-softmax confidence and an inverse-std weighted L2
-on the fine expected offset (the formulation of the LoFTR paper)."""
+on the fine expected offset (the formulation of the LoFTR paper), plus an optional cross-entropy
+of the fine heat map against the target's bilinear weights on the window grid.
+
+Why the cross-entropy: the L2 on the expectation alone is satisfied by a flat heat map whose
+centroid happens to land on the target, and the lite model learned exactly that (heat std near
+that of a uniform window); a flat heat shrinks offsets toward the window centre and lets small
+appearance asymmetries (one image noisier, lower sun) pull the centroid by half a pixel or more.
+The bilinear target is the peaked heat whose expectation is the target itself, so the two terms
+agree at their optimum."""
 
 from __future__ import annotations
 
@@ -15,6 +23,7 @@ from nacmosaic.errors import InputError
 class LossConfig:
     """Loss weights. ``alpha``/``gamma`` are the focal parameters; ``pos_weight``/``neg_weight``
     scale the mean positive and mean negative focal terms; ``fine_weight`` scales the fine loss;
+    ``fine_ce_weight`` the fine heat-map cross-entropy (0 = off, the LoFTR paper's loss);
     ``max_fine_matches`` caps the ground-truth matches sent to the fine stage per batch."""
 
     alpha: float = 0.25
@@ -22,6 +31,7 @@ class LossConfig:
     pos_weight: float = 1.0
     neg_weight: float = 1.0
     fine_weight: float = 1.0
+    fine_ce_weight: float = 0.0
     max_fine_matches: int = 512
     eps: float = 1e-6
 
@@ -71,10 +81,51 @@ def fine_l2_std_loss(expec: Tensor, target: Tensor) -> Tensor:
     return (((t - e[:, :2]) ** 2).sum(-1) * w).mean()
 
 
+def bilinear_window_target(target: Tensor, window: int) -> Tensor:
+    """(M, 2) offsets (x, y) in [-1, 1] half-window units -> (M, window**2) bilinear weights on the
+    window's cell grid (row-major, x fastest; cells at ``linspace(-1, 1, window)``). Each row sums
+    to 1 and its expectation over the grid equals the offset."""
+    pos = (target.clamp(-1.0, 1.0) + 1.0) * (window - 1) / 2.0       # cell units, 0 .. window-1
+    lo = pos.floor().clamp(0, window - 2)
+    frac = pos - lo
+    lo = lo.long()
+    out = target.new_zeros(target.shape[0], window, window)
+    rows = torch.arange(target.shape[0], device=target.device)
+    for dy in (0, 1):
+        wy = frac[:, 1] if dy else 1.0 - frac[:, 1]
+        for dx in (0, 1):
+            wx = frac[:, 0] if dx else 1.0 - frac[:, 0]
+            out[rows, lo[:, 1] + dy, lo[:, 0] + dx] += wx * wy
+    return out.reshape(target.shape[0], window * window)
+
+
+def fine_heat_ce_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """Mean cross-entropy ``-sum(q log softmax(logits))`` over matches whose target lies inside the
+    window (max |target| < 1), ``q`` the target's bilinear weights (:func:`bilinear_window_target`).
+    ``logits`` (M, W*W) with W odd; 0 when no match qualifies."""
+    window = int(round(logits.shape[1] ** 0.5)) if logits.dim() == 2 else 0
+    if logits.dim() != 2 or window * window != logits.shape[1] or target.shape != (logits.shape[0], 2):
+        raise InputError(f"fine heat loss: expected (M, W*W) and (M, 2), got {tuple(logits.shape)} and "
+                         f"{tuple(target.shape)}")
+    inside = target.abs().amax(dim=1) < 1.0
+    if not inside.any():
+        return logits.sum() * 0.0
+    q = bilinear_window_target(target[inside], window)
+    return -(q * torch.log_softmax(logits[inside], dim=1)).sum(-1).mean()
+
+
 def loftr_loss(conf: Tensor, gt_matrix: Tensor, expec: Tensor, target: Tensor,
-               cfg: LossConfig = LossConfig()) -> tuple[Tensor, dict[str, float]]:
-    """Total loss ``coarse + fine_weight * fine`` and its parts as floats."""
+               cfg: LossConfig = LossConfig(), fine_logits: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
+    """Total loss ``coarse + fine_weight * fine + fine_ce_weight * fine_ce`` and its parts as floats
+    (``fine_logits`` (M, W*W) is needed when ``fine_ce_weight`` > 0)."""
     lc = coarse_focal_loss(conf, gt_matrix, cfg.alpha, cfg.gamma, cfg.pos_weight, cfg.neg_weight, cfg.eps)
     lf = fine_l2_std_loss(expec, target) if expec.shape[0] else conf.sum() * 0.0
     total = lc + cfg.fine_weight * lf
-    return total, {"loss": float(total.detach()), "coarse": float(lc.detach()), "fine": float(lf.detach())}
+    parts = {"coarse": float(lc.detach()), "fine": float(lf.detach())}
+    if cfg.fine_ce_weight > 0:
+        if fine_logits is None:
+            raise InputError("fine heat loss: fine_ce_weight > 0 needs the fine logits")
+        lce = fine_heat_ce_loss(fine_logits, target) if fine_logits.shape[0] else conf.sum() * 0.0
+        total = total + cfg.fine_ce_weight * lce
+        parts["fine_ce"] = float(lce.detach())
+    return total, {"loss": float(total.detach()), **parts}

@@ -325,13 +325,9 @@ class LoFTRMatcher(nn.Module):
         table = padded.permute(0, 2, 3, 1).reshape(bsz * hp * wp, ch)
         return table.index_select(0, flat).reshape(ids.shape[0], FINE_WINDOW * FINE_WINDOW, ch)
 
-    def forward_fine(self, feat_f0: Tensor, feat_f1: Tensor, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor) -> Tensor:
-        """Fine stage for M coarse matches (int64 ``b_ids``, ``i_ids``, ``j_ids``, shape (M,)).
-
-        Returns (M, 3): the expected position ``(dx, dy)`` of image0's window centre inside image1's
-        5 x 5 window, in [-1, 1] units of the half window (4 pixels), and its standard deviation
-        (sum of the x and y std, same units), as LoFTR's FineMatching.
-        """
+    def fine_logits(self, feat_f0: Tensor, feat_f1: Tensor, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor) -> Tensor:
+        """(M, FINE_WINDOW**2) similarity of image0's window centre to each cell of image1's window
+        (row-major, x fastest) for M coarse matches: the logits whose softmax is the fine heat map."""
         cf = self.config["fine"]["d_model"]
         w0 = self._windows(feat_f0, b_ids, i_ids)
         w1 = self._windows(feat_f1, b_ids, j_ids)
@@ -340,17 +336,16 @@ class LoFTRMatcher(nn.Module):
         w0 = merge(torch.cat([w0[..., :cf], w0[:, centre:centre + 1, cf:].expand(-1, w0.shape[1], -1)], -1))
         w1 = merge(torch.cat([w1[..., :cf], w1[:, centre:centre + 1, cf:].expand(-1, w1.shape[1], -1)], -1))
         w0, w1 = self.loftr_fine(w0, w1)
-        sim = torch.einsum("mc,mrc->mr", w0[:, centre], w1) / cf ** 0.5
-        heat = F.softmax(sim, dim=1)                                         # (M, WW)
-        g = torch.linspace(-1.0, 1.0, FINE_WINDOW, device=heat.device, dtype=heat.dtype)
-        gx = g.repeat(FINE_WINDOW)                                           # x varies fastest (row-major)
-        gy = g.repeat_interleave(FINE_WINDOW)
-        grid = torch.stack([gx, gy], dim=-1)                                 # (WW, 2)
-        mean = heat @ grid                                                   # (M, 2)
-        var = heat @ (grid ** 2) - mean ** 2
-        # sqrt's gradient is infinite at 0: clamp the value and stop the gradient below the floor
-        std = torch.sqrt(torch.clamp(var, min=1e-10)).sum(-1, keepdim=True)
-        return torch.cat([mean, std], dim=-1)
+        return torch.einsum("mc,mrc->mr", w0[:, centre], w1) / cf ** 0.5
+
+    def forward_fine(self, feat_f0: Tensor, feat_f1: Tensor, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor) -> Tensor:
+        """Fine stage for M coarse matches (int64 ``b_ids``, ``i_ids``, ``j_ids``, shape (M,)).
+
+        Returns (M, 3): the expected position ``(dx, dy)`` of image0's window centre inside image1's
+        5 x 5 window, in [-1, 1] units of the half window (4 pixels), and its standard deviation
+        (sum of the x and y std, same units), as LoFTR's FineMatching.
+        """
+        return fine_expectation(self.fine_logits(feat_f0, feat_f1, b_ids, i_ids, j_ids))
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -374,6 +369,24 @@ class LoFTRMatcher(nn.Module):
         p0 = cell_to_pixel(i_ids, wc).to(conf.dtype) + self.coarse_offset
         p1 = cell_to_pixel(j_ids, wc).to(conf.dtype) + expec[:, :2] * FINE_OFFSET_SCALE + self.coarse_offset
         return {"points0": p0, "points1": p1, "confidence": mconf, "batch_ids": b_ids, "fine_std": expec[:, 2]}
+
+
+def fine_grid(like: Tensor) -> Tensor:
+    """(FINE_WINDOW**2, 2) (x, y) of each fine-window cell in half-window units, row-major."""
+    g = torch.linspace(-1.0, 1.0, FINE_WINDOW, device=like.device, dtype=like.dtype)
+    return torch.stack([g.repeat(FINE_WINDOW), g.repeat_interleave(FINE_WINDOW)], dim=-1)
+
+
+def fine_expectation(logits: Tensor) -> Tensor:
+    """(M, FINE_WINDOW**2) fine logits -> (M, 3): softmax expectation (dx, dy) and std (sum of the x
+    and y std), half-window units."""
+    heat = F.softmax(logits, dim=1)
+    grid = fine_grid(heat)
+    mean = heat @ grid
+    var = heat @ (grid ** 2) - mean ** 2
+    # sqrt's gradient is infinite at 0: clamp the value and stop the gradient below the floor
+    std = torch.sqrt(torch.clamp(var, min=1e-10)).sum(-1, keepdim=True)
+    return torch.cat([mean, std], dim=-1)
 
 
 def cell_to_pixel(ids: Tensor, wc: int) -> Tensor:

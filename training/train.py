@@ -5,7 +5,8 @@ fine stage on (at most ``max_fine_matches``) ground-truth matches, focal + fine 
 linear warm-up and cosine decay. The run directory holds ``last.pt`` (every ``ckpt_every`` steps,
 every ``ckpt_minutes`` and on interrupt), ``best.pt`` (highest validation RA-5), ``log.csv`` (loss
 per logged step) and ``val.csv`` (validation RA-1/RA-5 and match count on a fixed set of unseen
-180-deg azimuth-difference pairs). ``resume`` restores model, optimizer, LR schedule, step and the
+180-deg azimuth-difference pairs), both mirrored to ``tensorboard/`` when the tensorboard package
+is installed. ``resume`` restores model, optimizer, LR schedule, step and the
 random generators, so a resumed run continues the same sequence of batches.
 """
 
@@ -31,8 +32,9 @@ from training.checkpoint import load_checkpoint, save_checkpoint
 from training.data import DataConfig, MapPairSource, build_source, chance_ra, collate, procedural_maps, \
     sample_batch, validation_pairs
 from training.losses import LossConfig, loftr_loss
-from training.model import MODEL_CONFIGS, build_model, count_parameters
+from training.model import FINE_WINDOW, MODEL_CONFIGS, build_model, count_parameters, fine_expectation
 from training.supervision import coarse_targets, fine_targets
+from training.tblog import ScalarLog
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +94,8 @@ class TrainConfig:
             raise InputError(f"--device {self.device!r}: choose cpu or cuda")
         if self.device == "cuda" and not torch.cuda.is_available():
             raise InputError("--device cuda: no CUDA device is available")
+        if not (self.loss.fine_ce_weight >= 0 and math.isfinite(self.loss.fine_ce_weight)):
+            raise InputError(f"--fine-ce-weight {self.loss.fine_ce_weight}: must be a non-negative number")
         if self.val_crop % 8:
             raise InputError(f"val_crop {self.val_crop}: must be a multiple of 8")
         self.data_config.validate()
@@ -134,12 +138,15 @@ def train_step(model, batch, optimizer, cfg: TrainConfig, step: int, generator: 
     gt = coarse_targets(batch.mapping, tuple(im0.shape[2:]), batch.valid0, batch.valid1)
     conf, ff0, ff1 = model.forward_coarse(im0, im1)
     b, i, j, offsets = fine_targets(gt, cfg.loss.max_fine_matches, generator)
-    loss_cfg = cfg.loss if step >= cfg.fine_start else replace(cfg.loss, fine_weight=0.0)
-    if b.numel() and loss_cfg.fine_weight > 0:
-        expec = model.forward_fine(ff0, ff1, b.to(dev), i.to(dev), j.to(dev))
+    loss_cfg = cfg.loss if step >= cfg.fine_start else replace(cfg.loss, fine_weight=0.0, fine_ce_weight=0.0)
+    logits = None
+    if b.numel() and (loss_cfg.fine_weight > 0 or loss_cfg.fine_ce_weight > 0):
+        logits = model.fine_logits(ff0, ff1, b.to(dev), i.to(dev), j.to(dev))
+        expec = fine_expectation(logits)
     else:
         expec, offsets = conf.new_zeros((0, 3)), conf.new_zeros((0, 2))
-    loss, parts = loftr_loss(conf, gt.matrix.to(dev), expec, offsets.to(dev), loss_cfg)
+        logits = conf.new_zeros((0, FINE_WINDOW * FINE_WINDOW))
+    loss, parts = loftr_loss(conf, gt.matrix.to(dev), expec, offsets.to(dev), loss_cfg, fine_logits=logits)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if cfg.grad_clip > 0:
@@ -304,6 +311,7 @@ def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) ->
 
     old_term = signal.signal(signal.SIGTERM, on_term) if _main_thread() else None
     bar = _Bar(cfg.steps, start)
+    scalars = ScalarLog(out)
     step = start
     last_val = -1
     summary: dict[str, Any] = {"out": str(out), "start_step": start, "interrupted": False}
@@ -312,9 +320,11 @@ def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) ->
     def run_validation() -> None:
         nonlocal best, last_val
         v = validate(model, val_pairs)
-        _append_csv(out / "val.csv", {"step": step, "ra1": f"{v['ra1']:.4f}", "ra5": f"{v['ra5']:.4f}",
-                                      "matches": f"{v['matches']:.1f}", "ra5_mnn": f"{v['ra5_mnn']:.4f}",
-                                      "matches_mnn": f"{v['matches_mnn']:.1f}"})
+        val_row = {"step": step, "ra1": f"{v['ra1']:.4f}", "ra5": f"{v['ra5']:.4f}",
+                   "matches": f"{v['matches']:.1f}", "ra5_mnn": f"{v['ra5_mnn']:.4f}",
+                   "matches_mnn": f"{v['matches_mnn']:.1f}"}
+        _append_csv(out / "val.csv", val_row)
+        scalars.write("val", step, val_row)
         log.info("step %d validation: RA-5 %.3f RA-1 %.3f, %.1f matches/pair (all mutual NN: RA-5 %.3f, %.1f)",
                  step, v["ra5"], v["ra1"], v["matches"], v["ra5_mnn"], v["matches_mnn"])
         summary["val"] = v
@@ -352,9 +362,12 @@ def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) ->
                        "loss": f"{np.mean([w['loss'] for w in window]):.5f}",
                        "coarse": f"{np.mean([w['coarse'] for w in window]):.5f}",
                        "fine": f"{np.mean([w['fine'] for w in window]):.5f}",
+                       **({"fine_ce": f"{np.mean([w['fine_ce'] for w in window]):.5f}"}
+                          if "fine_ce" in window[0] else {}),
                        "gt_matches": f"{np.mean([w['gt_matches'] for w in window]):.1f}",
                        "pairs_per_s": f"{len(window) * cfg.batch / max(dt, 1e-9):.2f}"}
                 _append_csv(out / "log.csv", row)
+                scalars.write("train", step, row)
                 bar.update(step, f"loss {row['loss']} {row['pairs_per_s']} pairs/s", True)
                 summary["last_loss"] = float(row["loss"])
                 window, t_win = [], time.time()
@@ -373,6 +386,7 @@ def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) ->
         log.warning("interrupted at step %d: saving %s", step, last)
     finally:
         bar.close()
+        scalars.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
     if stop["flag"]:
@@ -401,7 +415,7 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                 device: str = "cpu", resume: bool = False, seed: int = 0, crop: int = 256,
                 threads: int = 2, warmup: int = 200, val_every: int = 250, ckpt_every: int = 500,
                 ckpt_minutes: float = 4.0, max_minutes: float | None = None, time_budget_min: float | None = None,
-                fine_start: int = 0,
+                fine_start: int = 0, fine_ce_weight: float = 0.0,
                 curriculum_steps: int = 0,
                 train_seeds: tuple[int, ...] = (1, 2, 3, 4), val_seed: int = 1000,
                 dem_size: int = 1024, val_pairs: int = 12, val_crop: int = 320,
@@ -421,5 +435,5 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                       ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes, max_minutes=max_minutes,
                       time_budget_min=time_budget_min, fine_start=fine_start, curriculum_steps=curriculum_steps,
                       data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
-                      data_config=dcfg)
+                      data_config=dcfg, loss=LossConfig(fine_ce_weight=fine_ce_weight))
     return train(cfg)
