@@ -520,9 +520,9 @@ def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path)
 
 def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
     """The README's main job: all six committed samples (suns 0-180 deg apart) register with the
-    bundled learned matcher, and every frame lands near its true position. Measured with the
-    shipped weights: 0.34-0.60 px RMS per frame (the issue's 0.5 px target is not yet met by D, E
-    and F; the bound here guards against regressions). SIFT leaves the bottom row unregistered."""
+    bundled learned matcher, and every frame lands within 0.5 px RMS of its true position.
+    Measured with the shipped weights: 0.19-0.40 px per frame (the first weights reached only
+    0.34-0.60). SIFT leaves the bottom row unregistered."""
     from nacmosaic.errors import NacMosaicError
     from nacmosaic.match.base import get_matcher
 
@@ -549,6 +549,6 @@ def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
         got = np.array([final * tuple(p) for p in pts])
         want = np.array([true * tuple(p) for p in pts]) + offset
         rms_px = float(np.sqrt(np.mean(np.sum((got - want) ** 2, axis=1)))) / pixel
-        assert rms_px < 0.75, f"{rec['file']}: RMS {rms_px:.2f} px from the truth"
+        assert rms_px < 0.5, f"{rec['file']}: RMS {rms_px:.2f} px from the truth"
     wide = [p for p in report["pairs"] if p["accepted"] and p["sun_azimuth_difference_deg"] >= 144]
     assert wide, "no pair with >= 144 deg azimuth difference was accepted"
