@@ -33,8 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def render(heights: np.ndarray, azimuth: float, elevation: float) -> np.ndarray:
     from synth.render import Sun, render_ortho
 
-    out = render_ortho(heights, 10.0, Sun(azimuth, elevation))
-    return np.asarray(getattr(out, "image", out), np.float32)
+    return render_ortho(heights, 10.0, Sun(azimuth, elevation)).image.astype(np.float32)
 
 
 def shifted(image: np.ndarray, x0: float, y0: float, size: int) -> np.ndarray:
@@ -83,7 +82,7 @@ def main(argv=None) -> int:
     from training.evaluate import make_matcher
 
     dem = generate_dem((args.size + 64, args.size + 64), pixel_size=10.0, seed=args.dem_seed, config="highlands")
-    heights = np.asarray(getattr(dem, "heights", dem), np.float64)
+    heights = dem.heights
     cases = [
         ("same sun, shift 0", (0, 3), (0, 3), (0.0, 0.0), 0.0),
         ("same sun, shift 0.5", (0, 3), (0, 3), (0.5, 0.5), 0.0),

@@ -139,7 +139,6 @@ def train_step(model, batch, optimizer, cfg: TrainConfig, step: int, generator: 
     conf, ff0, ff1 = model.forward_coarse(im0, im1)
     b, i, j, offsets = fine_targets(gt, cfg.loss.max_fine_matches, generator)
     loss_cfg = cfg.loss if step >= cfg.fine_start else replace(cfg.loss, fine_weight=0.0, fine_ce_weight=0.0)
-    logits = None
     if b.numel() and (loss_cfg.fine_weight > 0 or loss_cfg.fine_ce_weight > 0):
         logits = model.fine_logits(ff0, ff1, b.to(dev), i.to(dev), j.to(dev))
         expec = fine_expectation(logits)
