@@ -14,7 +14,7 @@ pytest.importorskip("torch")
 from nacmosaic.errors import OutputError  # noqa: E402
 from nacmosaic.match.base import Matches, register_matcher  # noqa: E402
 from synth.dataset import MANIFEST, append_manifest, make_meta, write_meta, write_png  # noqa: E402
-from training.evaluate import EvalConfig, aggregate, bin_angle, evaluate, make_matcher  # noqa: E402
+from training.evaluate import EvalConfig, aggregate, bin_angle, evaluate, lit_shared_cells, make_matcher  # noqa: E402
 
 H, W = 64, 80
 
@@ -81,6 +81,42 @@ def tiny_dataset(tmp_path_factory) -> Path:
     return root
 
 
+def _ortho_sample(shadow0, shadow1, offset):
+    from synth.dataset import OrthoMapping, PairSample
+    from synth.render import Sun
+
+    blank = np.zeros(shadow0.shape, np.uint8)
+    return PairSample(0, "ortho", blank, blank, shadow0, shadow1, Sun(0, 2), Sun(180, 2), np.zeros((0, 4)),
+                      OrthoMapping(float(offset[0]), float(offset[1]), shadow1.shape))
+
+
+def test_meets_target_needs_all_three_thresholds():
+    from training.evaluate import meets_target
+
+    good = {"ra5": 80.0, "matches_per_pair": 300.0, "ra1": 50.0}
+    assert meets_target(good)
+    for key, low in (("ra5", 79.9), ("matches_per_pair", 299.0), ("ra1", 49.9)):
+        assert not meets_target({**good, key: low})
+
+
+def test_lit_shared_cells_counts_cells_lit_in_both_images():
+    # 64 x 80 px = 8 x 10 cells of 8 px; cell centres at 4, 12, ... px
+    lit = np.zeros((H, W), bool)
+    assert lit_shared_cells(_ortho_sample(lit, lit, (0, 0))) == 80
+    # image0's left half (x < 40: 5 cell columns) in shadow -> 40 cells
+    half = lit.copy()
+    half[:, :40] = True
+    assert lit_shared_cells(_ortho_sample(half, lit, (0, 0))) == 40
+    # a shift of +16 px moves the last two cell columns of image0 outside image1 -> 8 x 8 cells
+    assert lit_shared_cells(_ortho_sample(lit, lit, (16, 0))) == 64
+    # image0 lit at x0 = 44, 52, 60 (inside image1 after the shift); image1 dark for x1 < 64, so
+    # x0 = 52, 60 (x1 = 68, 76) remain: 2 columns
+    right = lit.copy()
+    right[:, :64] = True
+    assert lit_shared_cells(_ortho_sample(half, right, (16, 0))) == 16
+    assert lit_shared_cells(_ortho_sample(~lit, lit, (0, 0))) == 0
+
+
 def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
     report = evaluate([tiny_dataset], ["fixed-error"], tmp_path / "report", EvalConfig(az_bin_deg=15, el_bin_deg=1))
     cells = {(c["az_diff_deg"], c["el_diff_deg"]): c for c in report["cells"]}
@@ -90,12 +126,18 @@ def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
     assert pooled["ra1"] == pytest.approx(100 * 4 / 15)
     assert pooled["ra5"] == pytest.approx(100 * 13 / 15)
     assert pooled["matches_per_pair"] == pytest.approx(7.5)
+    # no shadow: every coarse cell whose image lies inside image1 counts; pairs 0 and 2 shifted (5, -3) and (2, 2)
+    # no shadow: every 8 px cell whose image lies inside image1 counts: pair 0 (shift 5, -3) loses
+    # the last cell column (9 x 8), pair 2 (shift 2, 2) none (10 x 8)
+    assert pooled["lit_cells_per_pair"] == pytest.approx((72 + 80) / 2)
     quarter = cells[(90.0, 0.0)]  # 12 matches, 2 without ground truth count as wrong
     assert quarter["ra1"] == pytest.approx(100 * 10 / 12) and quarter["ra5"] == pytest.approx(100 * 10 / 12)
     head = report["headline"][0]
     assert head["ra5"] == pytest.approx(100 * 23 / 27)
     assert head["min_ra5_az90"] == pytest.approx(100 * 10 / 12)
     assert head["mean_ra5_az90"] == pytest.approx((100 * 10 / 12 + 100 * 13 / 15) / 2)
+    # both hard cells miss the 300-match target (the 90-deg cell has RA-1 83 % and RA-5 83 %)
+    assert head["cells_az90"] == 2 and head["cells_az90_on_target"] == 0
 
     out = tmp_path / "report"
     with open(out / "cells.csv") as fh:
@@ -103,6 +145,7 @@ def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
     assert {r["az_diff_deg"] for r in rows} == {"180.0000", "90.0000"}
     assert float(next(r for r in rows if r["az_diff_deg"] == "180.0000")["ra1"]) == pytest.approx(26.6667, abs=1e-3)
     assert (out / "heatmap_unseen.png").stat().st_size > 1000
+    assert (out / "lit_unseen.png").stat().st_size > 1000
     assert json.loads((out / "summary.json").read_text())["matchers"] == ["fixed-error"]
     assert "| unseen | fixed-error | 3 |" in (out / "summary.md").read_text()
     with pytest.raises(OutputError, match="not empty"):

@@ -10,12 +10,17 @@ are multiples of the bin width). Per cell and matcher:
 
 - ``ra1``, ``ra5``: percent of all the cell's matches with error < 1 px / < 5 px (pooled over pairs);
   0 when there are no matches (the ``matches`` column tells the two cases apart);
-- ``matches_per_pair``: mean match count; ``seconds_per_pair``: mean wall time of ``match()``.
+- ``matches_per_pair``: mean match count; ``seconds_per_pair``: mean wall time of ``match()``;
+- ``lit_cells_per_pair``: mean count of 8 x 8 px cells of image0 whose centre is sunlit and whose
+  ground-truth image is inside image1 and sunlit there (raw shadow masks): how much lit ground
+  the pair shares, in units of LoFTR's coarse grid. Where it is small the pair is nearly all
+  shadow in one image (a 0 deg sun): a matcher can only be right there by context, never by texture.
 
 The report folder holds ``cells.csv`` (one row per set, matcher and cell), ``pairs.csv`` (one row
 per pair and matcher), ``summary.json`` (headline numbers and notes on skipped matchers),
-``summary.md`` (a table for the README) and ``heatmap_<set>.png`` (one panel per metric, one matcher
-per row, cells annotated; azimuth difference across, elevation difference down).
+``summary.md`` (a table for the README), ``heatmap_<set>.png`` (one panel per metric, one matcher
+per row, cells annotated; azimuth difference across, elevation difference down) and
+``lit_<set>.png`` (correct matches against shared lit ground for the pairs beyond 90 deg).
 """
 
 from __future__ import annotations
@@ -41,7 +46,10 @@ from nacmosaic.progress import track
 log = logging.getLogger(__name__)
 
 METRICS = (("ra1", "RA-1 (%)"), ("ra5", "RA-5 (%)"), ("matches_per_pair", "matches / pair"),
-           ("seconds_per_pair", "s / pair"))
+           ("seconds_per_pair", "s / pair"), ("lit_cells_per_pair", "lit shared cells / pair"))
+
+#: grid step (px) of :func:`lit_shared_cells`: LoFTR's coarse stride
+LIT_CELL_PX = 8
 
 
 @dataclass(frozen=True)
@@ -144,6 +152,25 @@ def reprojection_errors(sample, matches: Matches) -> np.ndarray:
     return err
 
 
+def lit_shared_cells(sample, cell: int = LIT_CELL_PX) -> int:
+    """Number of ``cell`` x ``cell`` px cells of image0 whose centre pixel is sunlit and maps (ground
+    truth) inside image1 onto a sunlit pixel (nearest pixel of the raw shadow masks)."""
+    h, w = sample.shadow0.shape
+    ys, xs = np.mgrid[cell // 2:h:cell, cell // 2:w:cell]
+    xy0 = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    lit = ~sample.shadow0[ys.ravel(), xs.ravel()]
+    xy1, valid = sample.map_points(xy0)
+    xy1 = np.asarray(xy1, np.float64)
+    valid = np.asarray(valid, bool) & np.all(np.isfinite(xy1), axis=1)
+    h1, w1 = sample.shadow1.shape
+    c = np.rint(xy1[valid]).astype(np.int64)
+    inside = (c[:, 0] >= 0) & (c[:, 0] < w1) & (c[:, 1] >= 0) & (c[:, 1] < h1)
+    lit1 = np.zeros(len(xy0), bool)
+    idx = np.flatnonzero(valid)[inside]
+    lit1[idx] = ~sample.shadow1[c[inside, 1], c[inside, 0]]
+    return int(np.sum(lit & lit1))
+
+
 def bin_angle(value: float, width: float) -> float:
     """Cell centre (a multiple of ``width``) of an angle difference in degrees."""
     return float(math.floor(value / width + 0.5) * width)
@@ -163,6 +190,7 @@ class PairResult:
     correct5: int
     median_error: float
     seconds: float
+    lit_cells: int = 0
 
 
 def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, config: EvalConfig) -> list[PairResult]:
@@ -180,7 +208,7 @@ def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, confi
         out.append(PairResult(set_name, label, int(sample.index), float(sample.azimuth_difference_deg),
                               float(sample.elevation_difference_deg), int(len(m)), int(np.sum(err < t1)),
                               int(np.sum(err < t5)), float(np.median(finite)) if len(finite) else float("nan"),
-                              float(seconds)))
+                              float(seconds), lit_shared_cells(sample)))
     return out
 
 
@@ -201,14 +229,25 @@ def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float) -> li
             "ra5": 100.0 * sum(r.correct5 for r in rs) / total if total else 0.0,
             "matches_per_pair": total / len(rs),
             "seconds_per_pair": float(np.mean([r.seconds for r in rs])),
+            "lit_cells_per_pair": float(np.mean([r.lit_cells for r in rs])),
         })
     return rows
 
 
+#: the issue's per-cell target for azimuth differences >= 90 deg: RA-5 %, matches per pair, RA-1 %
+TARGET_RA5, TARGET_MATCHES, TARGET_RA1 = 80.0, 300.0, 50.0
+
+
+def meets_target(cell: dict) -> bool:
+    """Whether one cell reaches RA-5 >= 80 %, >= 300 matches per pair and RA-1 >= 50 %."""
+    return (cell["ra5"] >= TARGET_RA5 and cell["matches_per_pair"] >= TARGET_MATCHES
+            and cell["ra1"] >= TARGET_RA1)
+
+
 def headline(rows: Sequence[dict], min_az: float = 90.0) -> list[dict]:
     """Per set and matcher: pooled RA-1 / RA-5 and mean matches over all cells, and the worst and
-    mean (unweighted over cells) values of the cells with azimuth difference >= ``min_az`` (the
-    issue's target: every such cell RA-5 >= 80 % with >= 300 matches, RA-1 >= 50 %)."""
+    mean (unweighted over cells) values of the cells with azimuth difference >= ``min_az``, and how
+    many of those cells meet the target (:func:`meets_target`)."""
     out = []
     keys = sorted({(r["set"], r["matcher"]) for r in rows})
     for set_name, matcher in keys:
@@ -225,7 +264,8 @@ def headline(rows: Sequence[dict], min_az: float = 90.0) -> list[dict]:
                         min_matches_az90=min(r["matches_per_pair"] for r in hard),
                         mean_ra1_az90=float(np.mean([r["ra1"] for r in hard])),
                         mean_ra5_az90=float(np.mean([r["ra5"] for r in hard])),
-                        mean_matches_az90=float(np.mean([r["matches_per_pair"] for r in hard])))
+                        mean_matches_az90=float(np.mean([r["matches_per_pair"] for r in hard])),
+                        cells_az90=len(hard), cells_az90_on_target=sum(meets_target(r) for r in hard))
         out.append(item)
     return out
 
@@ -265,7 +305,8 @@ def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequen
         if key not in scales:
             vals = [r[key] for r in rs]
             scales[key] = (0, max(vals) if vals and max(vals) > 0 else 1)
-    cmaps = {"ra1": "viridis", "ra5": "viridis", "matches_per_pair": "magma", "seconds_per_pair": "cividis"}
+    cmaps = {"ra1": "viridis", "ra5": "viridis", "matches_per_pair": "magma", "seconds_per_pair": "cividis",
+             "lit_cells_per_pair": "gray"}
     for row, matcher in enumerate(matchers):
         grid = {key: np.full((len(els), len(azs)), np.nan) for key, _ in METRICS}
         for r in rs:
@@ -298,13 +339,48 @@ def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequen
     plt.close(fig)
 
 
+def plot_lit_ground(path: Path, results: Sequence[PairResult], set_name: str, min_az: float = 90.0) -> None:
+    """Scatter of one set's pairs with azimuth difference >= ``min_az``: matches under 5 px per pair
+    against the lit ground the pair shares (:func:`lit_shared_cells`), one panel per matcher, points
+    coloured by azimuth difference; the dashed lines mark the target's 240 correct matches (80 % of
+    300) and, on the diagonal, one correct match per lit shared cell."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rs = [r for r in results if r.set == set_name and r.az_diff >= min_az]
+    matchers = list(dict.fromkeys(r.matcher for r in rs))
+    if not matchers:
+        return
+    fig, axes = plt.subplots(1, len(matchers), squeeze=False, figsize=(4.2 * len(matchers), 3.6), sharey=True)
+    top = max(max(r.lit_cells for r in rs), max(r.correct5 for r in rs), TARGET_RA5 / 100 * TARGET_MATCHES) * 1.05
+    for ax, matcher in zip(axes[0], matchers):
+        mine = [r for r in rs if r.matcher == matcher]
+        sc = ax.scatter([r.lit_cells for r in mine], [r.correct5 for r in mine], c=[r.az_diff for r in mine],
+                        cmap="plasma", vmin=min_az, vmax=180, s=14)
+        ax.axhline(TARGET_RA5 / 100 * TARGET_MATCHES, color="0.4", ls="--", lw=0.8)
+        ax.plot([0, top], [0, top], color="0.6", ls=":", lw=0.8)
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, top)
+        ax.set_title(matcher, fontsize=9)
+        ax.set_xlabel("lit shared 8 px cells / pair", fontsize=8)
+    axes[0][0].set_ylabel("matches under 5 px / pair", fontsize=8)
+    fig.colorbar(sc, ax=axes[0].tolist(), label="azimuth difference (deg)")
+    fig.suptitle(f"{set_name}: pairs with azimuth difference >= {min_az:g} deg", fontsize=9)
+    with atomic_output(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
 def _markdown(head: Sequence[dict], notes: Sequence[str]) -> str:
     lines = ["| set | matcher | pairs | RA-1 % | RA-5 % | matches/pair | s/pair | az >= 90: mean RA-1 % | "
-             "mean RA-5 % | min RA-5 % | min matches/pair |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for h in head:
         hard = ([f"{h[k]:.1f}" for k in ("mean_ra1_az90", "mean_ra5_az90", "min_ra5_az90")]
-                + [f"{h['min_matches_az90']:.0f}"]) if "min_ra5_az90" in h else ["-"] * 4
+                + [f"{h['min_matches_az90']:.0f}", f"{h['cells_az90_on_target']} of {h['cells_az90']}"]
+                ) if "min_ra5_az90" in h else ["-"] * 5
         lines.append(f"| {h['set']} | {h['matcher']} | {h['pairs']} | {h['ra1']:.1f} | {h['ra5']:.1f} | "
                      f"{h['matches_per_pair']:.0f} | {h['seconds_per_pair']:.2f} | " + " | ".join(hard) + " |")
     lines += [f"\n- {n}" for n in notes]
@@ -369,5 +445,6 @@ def evaluate(data: Sequence[str | os.PathLike], matchers: Sequence[str], out: st
         tmp.write_text(_markdown(head, notes))
     for set_name in datasets:
         plot_heatmaps(out / f"heatmap_{set_name}.png", cells, set_name, notes)
+        plot_lit_ground(out / f"lit_{set_name}.png", pairs, set_name)
     log.info("eval report -> %s", out)
     return {"cells": cells, "pairs": pairs, "headline": head, "notes": notes}
