@@ -126,7 +126,6 @@ def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
     assert pooled["ra1"] == pytest.approx(100 * 4 / 15)
     assert pooled["ra5"] == pytest.approx(100 * 13 / 15)
     assert pooled["matches_per_pair"] == pytest.approx(7.5)
-    # no shadow: every coarse cell whose image lies inside image1 counts; pairs 0 and 2 shifted (5, -3) and (2, 2)
     # no shadow: every 8 px cell whose image lies inside image1 counts: pair 0 (shift 5, -3) loses
     # the last cell column (9 x 8), pair 2 (shift 2, 2) none (10 x 8)
     assert pooled["lit_cells_per_pair"] == pytest.approx((72 + 80) / 2)

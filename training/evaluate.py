@@ -190,7 +190,7 @@ class PairResult:
     correct5: int
     median_error: float
     seconds: float
-    lit_cells: int = 0
+    lit_cells: int
 
 
 def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, config: EvalConfig) -> list[PairResult]:
