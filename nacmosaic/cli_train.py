@@ -52,6 +52,8 @@ def register(app: typer.Typer) -> None:
                                              "cross-entropy against the target's bilinear weights (0 = off)."),
         curriculum_steps: int = typer.Option(0, "--curriculum-steps", help="Widen the sun azimuth difference "
                                              "of pairs from 30 to 180 deg over this many steps (0 = off)."),
+        hard_fraction: float = typer.Option(0.0, "--hard-fraction", help="Share of pairs drawn with sun "
+                                            "azimuths at least 90 deg apart (0 = uniform draw)."),
         train_seeds: str = typer.Option("1,2,3,4", "--train-seeds", help="Procedural DEM seeds of the pool."),
         val_seed: int = typer.Option(1000, "--val-seed", help="Unseen procedural DEM seed for validation."),
         dem_size: int = typer.Option(1024, "--dem-size", help="Side of the procedural DEMs in pixels (10 m/px)."),
@@ -67,7 +69,7 @@ def register(app: typer.Typer) -> None:
                               val_every=val_every, ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes,
                               max_minutes=max_minutes, time_budget_min=time_budget, fine_start=fine_start,
                               fine_ce_weight=fine_ce_weight,
-                              curriculum_steps=curriculum_steps,
+                              curriculum_steps=curriculum_steps, hard_fraction=hard_fraction,
                               train_seeds=_parse_seeds(train_seeds), val_seed=val_seed, dem_size=dem_size,
                               val_pairs=val_pairs, val_crop=val_crop)
         state = "interrupted" if summary.get("interrupted") else "stopped"

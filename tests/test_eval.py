@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from nacmosaic.errors import OutputError  # noqa: E402
+from nacmosaic.errors import InputError, OutputError  # noqa: E402
 from nacmosaic.match.base import Matches, register_matcher  # noqa: E402
 from synth.dataset import MANIFEST, append_manifest, make_meta, write_meta, write_png  # noqa: E402
 from training.evaluate import EvalConfig, aggregate, bin_angle, evaluate, lit_shared_cells, make_matcher  # noqa: E402
@@ -51,6 +51,14 @@ def write_tiny_dataset(root: Path) -> Path:
     return root
 
 
+def fixture_confidence(pair: dict) -> np.ndarray:
+    """Confidence the fixture gives each match: 0.9 under 1 px, 0.6 under 5 px, 0.35 beyond, and 0.6
+    for the points without ground truth (listed last)."""
+    size = np.linalg.norm(np.asarray(pair["errors"], float), axis=1)
+    conf = np.where(size < 1, 0.9, np.where(size < 5, 0.6, 0.35))
+    return np.concatenate([conf, np.full(pair["outside"], 0.6)])
+
+
 class FixedErrorMatcher:
     """Test fixture: returns ground truth plus the listed errors for the pair it recognises."""
 
@@ -71,7 +79,7 @@ class FixedErrorMatcher:
             # image0 points whose image lies beyond image1's right edge: no ground truth
             out0 = np.stack([np.full(p["outside"], W - 1.0 - p["offset"][0] + 3.0), np.full(p["outside"], 10.0)], 1)
             pts0, pts1 = np.vstack([pts0, out0]), np.vstack([pts1, out0 + [p["offset"][0], p["offset"][1]]])
-        return Matches(pts0, pts1, np.full(len(pts0), 0.9))
+        return Matches(pts0, pts1, fixture_confidence(p))
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +159,31 @@ def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
         evaluate([tiny_dataset], ["fixed-error"], out)
 
 
+def test_sweep_keeps_matches_above_each_confidence_floor(tiny_dataset, tmp_path):
+    report = evaluate([tiny_dataset], ["fixed-error"], tmp_path / "report",
+                      EvalConfig(sweep=(0.5, 0.7, 0.95)))
+    rows = {r["min_confidence"]: r for r in report["sweep"]}
+    assert sorted(rows) == [0.5, 0.7, 0.95]
+    # floor 0.5 drops pair 0's two 10 px matches (0.35): 180-deg cell 8 + 5 matches, all under 5 px,
+    # 4 under 1 px; the 90-deg cell keeps its 12 (2 without ground truth at 0.6)
+    half = rows[0.5]
+    assert half["matches_per_pair"] == pytest.approx(25 / 3)
+    assert half["ra5"] == pytest.approx(100 * 23 / 25) and half["ra1"] == pytest.approx(100 * 14 / 25)
+    assert half["min_ra5_az90"] == pytest.approx(100 * 10 / 12)
+    # floor 0.7 keeps only the sub-pixel matches: pair 0's four, pair 1's ten, none of pair 2
+    strict = rows[0.7]
+    assert strict["ra1"] == pytest.approx(100.0) and strict["matches_per_pair"] == pytest.approx(14 / 3)
+    assert strict["min_matches_az90"] == pytest.approx(2.0) and strict["mean_ra1_az90"] == pytest.approx(100.0)
+    assert rows[0.95]["matches_per_pair"] == 0 and rows[0.95]["ra5"] == 0.0
+    out = tmp_path / "report"
+    with open(out / "sweep.csv") as fh:
+        assert [r["min_confidence"] for r in csv.DictReader(fh)] == ["0.5000", "0.7000", "0.9500"]
+    assert (out / "sweep_unseen.png").stat().st_size > 1000
+    assert "| unseen | fixed-error | 0.7 | 100.0 |" in (out / "summary.md").read_text()
+    with pytest.raises(InputError, match="--sweep 1"):
+        evaluate([tiny_dataset], ["fixed-error"], tmp_path / "bad", EvalConfig(sweep=(0.5, 1.0)))
+
+
 def test_sift_baseline_in_same_run(tiny_dataset, tmp_path):
     report = evaluate([tiny_dataset], ["fixed-error", "sift"], tmp_path / "r", EvalConfig(max_pairs=2))
     assert {c["matcher"] for c in report["cells"]} == {"fixed-error", "sift"}
@@ -184,3 +217,29 @@ def test_lightglue_recovers_translation():
     assert len(m) > 20
     err = np.linalg.norm(m.points1 - m.points0 - [5, -7], axis=1)
     assert np.mean(err < 1.5) > 0.9
+
+
+def test_two_way_spec_refines_the_same_coarse_matches_both_ways(tiny_dataset, tmp_path):
+    import torch
+
+    from training.checkpoint import save_checkpoint
+    from training.model import build_model
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, build_model("tiny").eval())
+    cfg = EvalConfig(sweep=())
+    one, _ = make_matcher(f"ckpt:{ckpt}", cfg)
+    two, note = make_matcher(f"ckpt:{ckpt}+2way", cfg)
+    assert not one.symmetric_fine and two.symmetric_fine and "two-way" in note
+    report = evaluate([tiny_dataset], [f"ckpt:{ckpt}", f"ckpt:{ckpt}+2way"], tmp_path / "r", cfg)
+    assert {p.matcher for p in report["pairs"]} == {"ckpt:tiny", "ckpt:tiny+2way"}
+    from synth.dataset import load_dataset
+
+    sample = load_dataset(tiny_dataset)[0]
+    one.threshold = two.threshold = 0.0  # random weights: keep every mutual nearest neighbour
+    a, b = one.match(sample.image0, sample.image1), two.match(sample.image0, sample.image1)
+    # same coarse matches (image0 points), different image1 points
+    assert len(a) > 3 and np.array_equal(a.points0, b.points0) and not np.allclose(a.points1, b.points1)
+    with pytest.raises(InputError, match="applies to LoFTR"):
+        make_matcher("sift+2way", cfg)

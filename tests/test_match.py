@@ -299,7 +299,8 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     im0, im1 = shifted_pair(96, 128)
     pair = prepare_pair(im0, im1)
     t0, t1 = torch.from_numpy(pair.tensor0), torch.from_numpy(pair.tensor1)
-    onnx_matcher = LoftrOnnxMatcher(info["sidecar"], threshold=0.0)
+    # one-way fine refinement (the default), as the model's forward(); two-way is checked at the end
+    onnx_matcher = LoftrOnnxMatcher(info["sidecar"], threshold=0.0, symmetric_fine=False)
     border = model.config["match"]["border_rm"]
 
     # 1. the numpy selection is the model's selection, on the same confidence matrix
@@ -327,6 +328,25 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     assert np.allclose(got.confidence[a], ref["confidence"].numpy()[b], atol=1e-5)
     # the torch matcher (ckpt:PATH in eval) shares the glue and agrees too
     save_checkpoint(tmp_path / "tiny.pt", model)
-    torch_matcher = TorchLoftrMatcher.from_checkpoint(tmp_path / "tiny.pt", threshold=0.0)
+    torch_matcher = TorchLoftrMatcher.from_checkpoint(tmp_path / "tiny.pt", threshold=0.0, symmetric_fine=False)
     again = torch_matcher.match(im0, im1)
     assert abs(len(again) - len(got)) <= 2
+
+    # 4. two-way refinement (symmetric_fine): the offset is (e01 - e10) / 2, e10 the torch fine stage
+    # with the images' roles exchanged, and image1's point sits 4 px * offset from its cell
+    both = LoftrOnnxMatcher(info["sidecar"], threshold=0.0, symmetric_fine=True)
+    coarse, state = both._run_coarse(pair.tensor0, pair.tensor1)
+    ii, jj, _ = both.coarse_matches(pair, coarse)
+    offsets = both.fine_offsets(state, ii, jj)
+    with torch.no_grad():
+        _, _, f0, f1 = model.forward_coarse_features(t0, t1)
+        zeros = torch.zeros(len(ii), dtype=torch.int64)
+        e01 = model.forward_fine(f0, f1, zeros, torch.from_numpy(ii), torch.from_numpy(jj))[:, :2].numpy()
+        e10 = model.forward_fine(f1, f0, zeros, torch.from_numpy(jj), torch.from_numpy(ii))[:, :2].numpy()
+    assert len(ii) > 5 and np.abs(e10).max() > 0.05
+    assert np.allclose(offsets, (e01 - e10) / 2, atol=1e-4)
+    two_way = both.match(im0, im1)
+    expected = {(8 * (i % 16), 8 * (i // 16)): (8 * (j % 16), 8 * (j // 16)) + 4.0 * o
+                for i, j, o in zip(ii, jj, offsets)}
+    assert len(two_way) >= len(ii) - 2
+    assert all(np.allclose(q, expected[tuple(p)], atol=1e-3) for p, q in zip(two_way.points0, two_way.points1))

@@ -7,7 +7,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from nacmosaic.errors import ModelError, OutputError
+from nacmosaic.errors import InputError, ModelError, OutputError
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.data import DataConfig, MapPairSource, procedural_maps, validation_pairs
 from training.model import MODEL_CONFIGS, build_model, count_parameters
@@ -251,3 +251,22 @@ def test_training_scalars_go_to_tensorboard_when_it_is_installed(tmp_path, pool)
     with open(run / "log.csv") as f:
         logged = [float(r["loss"]) for r in csv.DictReader(f)]
     assert [round(e.value, 5) for e in acc.Scalars("train/loss")] == pytest.approx(logged, abs=1e-5)
+
+
+def test_hard_fraction_draws_pairs_at_least_90_deg_apart(pool):
+    import numpy as np
+
+    from training.data import HARD_AZIMUTH_DEG, _az_diff, sample_batch
+
+    source, _ = pool
+
+    def share_hard(fraction, seed):
+        batch = sample_batch(source, np.random.default_rng(seed), 60, augment=False, hard_fraction=fraction)
+        return np.mean([_az_diff(s0[0], s1[0]) >= HARD_AZIMUTH_DEG for s0, s1 in batch.suns])
+
+    assert share_hard(1.0, 0) == 1.0
+    # the uniform draw over 12 observation azimuths against 4 anchors leaves many easy pairs
+    assert share_hard(0.0, 0) < 0.8
+    assert 0.0 < share_hard(0.5, 0) < 1.0
+    with pytest.raises(InputError, match="--hard-fraction 1.5"):
+        TrainConfig(out="x", hard_fraction=1.5).validate()

@@ -236,11 +236,14 @@ class MapPairSource:
         self.cfg = cfg
 
     def sample(self, rng: np.random.Generator, azimuth_difference: float | None = None,
-               augment: bool = True, max_azimuth_difference: float = 180.0) -> dict:
+               augment: bool = True, max_azimuth_difference: float = 180.0,
+               min_azimuth_difference: float = 0.0) -> dict:
         """One pair as a dict (image0/1 float32 (S, S), valid0/1 bool, point_map, shift, suns, and
         origin0/1: the map pixel (x, y) of each crop's pixel (0, 0)).
         With ``azimuth_difference`` (deg) the observation map is the one whose azimuth differs from
-        the anchor's by that much (any elevation); else one within ``max_azimuth_difference``."""
+        the anchor's by that much (any elevation); else one whose azimuth differs by
+        ``min_azimuth_difference`` to ``max_azimuth_difference`` (the nearest bound when no
+        observation map lies between)."""
         cfg, s = self.cfg, self.cfg.crop
         for _ in range(50):
             m = self.maps[int(rng.integers(len(self.maps)))]
@@ -249,9 +252,13 @@ class MapPairSource:
             if azimuth_difference is not None:
                 want = (m.suns[a][0] + azimuth_difference) % 360.0
                 obs = [k for k in obs if abs(m.suns[k][0] - want) < 1e-6] or obs
-            elif max_azimuth_difference < 180.0:
-                near = [k for k in obs if _az_diff(m.suns[k][0], m.suns[a][0]) <= max_azimuth_difference + 1e-6]
-                obs = near or obs
+            else:
+                if max_azimuth_difference < 180.0:
+                    near = [k for k in obs if _az_diff(m.suns[k][0], m.suns[a][0]) <= max_azimuth_difference + 1e-6]
+                    obs = near or obs
+                if min_azimuth_difference > 0.0:
+                    far = [k for k in obs if _az_diff(m.suns[k][0], m.suns[a][0]) >= min_azimuth_difference - 1e-6]
+                    obs = far or obs
             o = obs[int(rng.integers(len(obs)))]
             h, w = m.images.shape[1:]
             x0 = int(rng.integers(0, w - s + 1))
@@ -307,7 +314,8 @@ class DatasetPairSource:
         self._masked_shadow = masked_shadow
 
     def sample(self, rng: np.random.Generator, azimuth_difference: float | None = None,
-               augment: bool = True, max_azimuth_difference: float = 180.0) -> dict:
+               augment: bool = True, max_azimuth_difference: float = 180.0,
+               min_azimuth_difference: float = 0.0) -> dict:
         """One pair, as :meth:`MapPairSource.sample` (the azimuth options are ignored: the dataset
         fixes its pairs); the crops sit at random places in the dataset's images, the crop of
         image1 near the ground-truth position of crop0's centre."""
@@ -363,12 +371,24 @@ def collate(samples: Sequence[dict]) -> PairBatch:
     return PairBatch(im0, im1, v0, v1, [s["point_map"] for s in samples], shift, [s["suns"] for s in samples])
 
 
+#: sun azimuth difference (deg) from which a training pair counts as hard (see ``hard_fraction``)
+HARD_AZIMUTH_DEG = 90.0
+
+
 def sample_batch(source, rng: np.random.Generator, batch: int, augment: bool = True,
-                 max_azimuth_difference: float = 180.0) -> PairBatch:
+                 max_azimuth_difference: float = 180.0, hard_fraction: float = 0.0) -> PairBatch:
     """``batch`` random pairs from ``source`` (a :class:`MapPairSource` or :class:`DatasetPairSource`),
-    sun azimuths at most ``max_azimuth_difference`` deg apart."""
-    kw = {} if max_azimuth_difference >= 180.0 else {"max_azimuth_difference": max_azimuth_difference}
-    return collate([source.sample(rng, augment=augment, **kw) for _ in range(batch)])
+    sun azimuths at most ``max_azimuth_difference`` deg apart. Each pair is drawn, with probability
+    ``hard_fraction``, among observation maps at least :data:`HARD_AZIMUTH_DEG` from the anchor
+    (ignored by dataset sources, whose pairs are fixed)."""
+    samples = []
+    for _ in range(batch):
+        kw = {} if max_azimuth_difference >= 180.0 else {"max_azimuth_difference": max_azimuth_difference}
+        # draw the coin only when it can matter, so runs without hard pairs keep their random stream
+        if hard_fraction > 0.0 and rng.random() < hard_fraction:
+            kw["min_azimuth_difference"] = min(HARD_AZIMUTH_DEG, max_azimuth_difference)
+        samples.append(source.sample(rng, augment=augment, **kw))
+    return collate(samples)
 
 
 def validation_pairs(source, n: int, seed: int, azimuth_difference: float | None = 180.0) -> list[dict]:

@@ -21,6 +21,14 @@ per pair and matcher), ``summary.json`` (headline numbers and notes on skipped m
 ``summary.md`` (a table for the README), ``heatmap_<set>.png`` (one panel per metric, one matcher
 per row, cells annotated; azimuth difference across, elevation difference down) and
 ``lit_<set>.png`` (correct matches against shared lit ground for the pairs beyond 90 deg).
+
+Operating points: a matcher's own threshold is one choice of how many matches to return. The
+report also keeps, per pair, only the matches whose confidence exceeds each floor of
+``EvalConfig.sweep`` (LoFTR: the coarse dual-softmax score; SIFT: one minus its ratio-test
+ratio over the ratio threshold) and gives the headline numbers at every floor: ``sweep.csv``, a
+second table in ``summary.md`` and ``sweep_<set>.png`` (mean RA-1 / RA-5 beyond 90 deg against
+mean matches per pair, with the cells on target). A floor below a matcher's own threshold changes
+nothing for it.
 """
 
 from __future__ import annotations
@@ -50,12 +58,16 @@ METRICS = (("ra1", "RA-1 (%)"), ("ra5", "RA-5 (%)"), ("matches_per_pair", "match
 
 #: grid step (px) of :func:`lit_shared_cells`: LoFTR's coarse stride
 LIT_CELL_PX = 8
+#: confidence floors of the operating-point sweep (LoFTR's own threshold is 0.2)
+DEFAULT_SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """Evaluation settings: ``max_pairs`` per set (None = all), ``max_size`` the longest working side
-    for LoFTR matchers (px), cell widths in degrees, error thresholds in pixels."""
+    for LoFTR matchers (px), cell widths in degrees, error thresholds in pixels, and the
+    ``sweep`` of confidence floors (each in [0, 1)) applied on top of every matcher's own output
+    for the operating-point table (:func:`sweep_table`)."""
 
     max_pairs: int | None = None
     max_size: int = 1024
@@ -63,10 +75,14 @@ class EvalConfig:
     el_bin_deg: float = 1.0
     thresholds_px: tuple[float, float] = (1.0, 5.0)
     device: str = "cpu"
+    sweep: tuple[float, ...] = DEFAULT_SWEEP
 
     def validate(self) -> None:
         if self.max_pairs is not None and self.max_pairs < 1:
             raise InputError(f"--max-pairs {self.max_pairs} must be at least 1")
+        bad = [t for t in self.sweep if not 0.0 <= t < 1.0]
+        if bad:
+            raise InputError(f"--sweep {bad[0]:g}: confidence floors must lie in [0, 1)")
         if self.az_bin_deg <= 0 or self.el_bin_deg <= 0:
             raise InputError("--az-bin and --el-bin must be positive (degrees)")
         if self.max_size < 16:
@@ -78,7 +94,8 @@ class TorchLoftrMatcher(LoftrPipeline):
     as the ONNX matcher: identical resizing, padding, coarse selection and coordinates."""
 
     def __init__(self, model, max_size: int = 1024, threshold: float | None = None,
-                 border_rm: int | None = None, device: str = "cpu", name: str = "torch") -> None:
+                 border_rm: int | None = None, device: str = "cpu", name: str = "torch",
+                 symmetric_fine: bool = False) -> None:
         from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW
 
         match_cfg = model.config["match"]
@@ -86,7 +103,7 @@ class TorchLoftrMatcher(LoftrPipeline):
         # official LoFTR weights put pixel centres at +0.5 (offset -0.5); ours at 0
         self.coarse_offset = float(getattr(model, "coarse_offset", 0.0))
         super().__init__(max_size, match_cfg["thr"] if threshold is None else threshold,
-                         match_cfg["border_rm"] if border_rm is None else border_rm)
+                         match_cfg["border_rm"] if border_rm is None else border_rm, symmetric_fine)
         self.device = torch.device(device)
         self.model = model.eval().to(self.device)
         self.name = name
@@ -116,11 +133,29 @@ class TorchLoftrMatcher(LoftrPipeline):
         j = torch.from_numpy(j_ids).to(self.device)
         return self.model.forward_fine(f0, f1, torch.zeros_like(i), i, j).float().cpu().numpy()
 
+    def _swap_state(self, state):
+        return state[1], state[0]
+
+
+#: suffix of a LoFTR matcher spec that turns on two-way fine refinement (``loftr+2way``)
+TWO_WAY_SUFFIX = "+2way"
+
 
 def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher | None, str]:
     """Build the matcher named by ``spec``: ``loftr`` (bundled ONNX), ``sift``, ``lightglue``,
-    ``onnx:PATH`` or ``ckpt:PATH``. Returns ``(matcher, note)``; an optional baseline that is not
-    installed (``lightglue``, or ``loftr`` without a bundled model) gives ``(None, why)``."""
+    ``onnx:PATH`` or ``ckpt:PATH``; a LoFTR spec ending in ``+2way`` refines its matches both ways
+    (:class:`~nacmosaic.match.loftr.LoftrPipeline`). Returns ``(matcher, note)``; an optional
+    baseline that is not installed (``lightglue``, or ``loftr`` without a bundled model) gives
+    ``(None, why)``."""
+    if spec.endswith(TWO_WAY_SUFFIX):
+        base = spec[: -len(TWO_WAY_SUFFIX)]
+        if not (base == "loftr" or base.startswith(("onnx:", "ckpt:"))):
+            raise InputError(f"--matcher {spec}: {TWO_WAY_SUFFIX} applies to LoFTR matchers (loftr, onnx:PATH, ckpt:PATH)")
+        matcher, note = make_matcher(base, config)
+        if matcher is not None:
+            matcher.symmetric_fine = True
+            note = f"{note}, two-way fine refinement"
+        return matcher, note
     if spec == "lightglue":
         from training.baselines import INSTALL_HINT, DiskLightGlueMatcher, lightglue_available
 
@@ -193,8 +228,26 @@ class PairResult:
     lit_cells: int
 
 
-def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, config: EvalConfig) -> list[PairResult]:
-    """Run one matcher over (the first ``max_pairs`` of) one dataset."""
+@dataclass(frozen=True)
+class SweepPoint:
+    """One pair matched by one matcher, keeping only its matches with confidence above
+    ``min_confidence`` (strictly, like LoFTR's own threshold)."""
+
+    set: str
+    matcher: str
+    index: int
+    az_diff: float
+    el_diff: float
+    min_confidence: float
+    matches: int
+    correct1: int
+    correct5: int
+
+
+def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, config: EvalConfig,
+                     sweep_out: list[SweepPoint] | None = None) -> list[PairResult]:
+    """Run one matcher over (the first ``max_pairs`` of) one dataset. With ``sweep_out``, also
+    append one :class:`SweepPoint` per pair and confidence floor of ``config.sweep``."""
     n = len(dataset) if config.max_pairs is None else min(len(dataset), config.max_pairs)
     t1, t5 = config.thresholds_px
     out = []
@@ -205,11 +258,35 @@ def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, confi
         seconds = time.perf_counter() - t0
         err = reprojection_errors(sample, m)
         finite = err[np.isfinite(err)]
-        out.append(PairResult(set_name, label, int(sample.index), float(sample.azimuth_difference_deg),
-                              float(sample.elevation_difference_deg), int(len(m)), int(np.sum(err < t1)),
+        az, el = float(sample.azimuth_difference_deg), float(sample.elevation_difference_deg)
+        out.append(PairResult(set_name, label, int(sample.index), az, el, int(len(m)), int(np.sum(err < t1)),
                               int(np.sum(err < t5)), float(np.median(finite)) if len(finite) else float("nan"),
                               float(seconds), lit_shared_cells(sample)))
+        if sweep_out is not None:
+            conf = np.asarray(m.confidence, np.float64) if len(m) else np.zeros(0)
+            for floor in config.sweep:
+                e = err[conf > floor]
+                sweep_out.append(SweepPoint(set_name, label, int(sample.index), az, el, float(floor), int(len(e)),
+                                            int(np.sum(e < t1)), int(np.sum(e < t5))))
     return out
+
+
+def sweep_table(points: Sequence[SweepPoint], az_bin: float, el_bin: float, min_az: float = 90.0) -> list[dict]:
+    """Operating points: per set, matcher and confidence floor, the :func:`headline` numbers of the
+    matches above that floor (pooled RA-1 / RA-5 and matches per pair over all cells; mean and worst
+    values and cells on target beyond ``min_az``)."""
+    groups: dict[float, list[PairResult]] = {}
+    for p in points:
+        groups.setdefault(p.min_confidence, []).append(
+            PairResult(p.set, p.matcher, p.index, p.az_diff, p.el_diff, p.matches, p.correct1, p.correct5,
+                       float("nan"), 0.0, 0))
+    rows = []
+    for floor, results in sorted(groups.items()):
+        for item in headline(aggregate(results, az_bin, el_bin), min_az):
+            item.pop("seconds_per_pair")
+            rows.append({"set": item.pop("set"), "matcher": item.pop("matcher"), "min_confidence": floor, **item})
+    rows.sort(key=lambda r: (r["set"], r["matcher"], r["min_confidence"]))
+    return rows
 
 
 def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float) -> list[dict]:
@@ -373,6 +450,64 @@ def plot_lit_ground(path: Path, results: Sequence[PairResult], set_name: str, mi
     plt.close(fig)
 
 
+def plot_sweep(path: Path, head: Sequence[dict], sweep: Sequence[dict], set_name: str) -> None:
+    """Operating points of one set beyond 90 deg: mean RA-5 (left) and mean RA-1 (right) over the
+    cells against their mean matches per pair, one line per matcher from its own threshold (the
+    headline) through the confidence floors of the sweep; each point is labelled with its floor and
+    the cells on target. Dashed lines: the target's 300 matches, RA-5 80 % and RA-1 50 %."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = {}
+    for h in head:
+        if h["set"] == set_name and "mean_ra5_az90" in h:
+            lines.setdefault(h["matcher"], []).append(("own", h))
+    for r in sweep:
+        if r["set"] == set_name and r["matcher"] in lines:
+            lines[r["matcher"]].append((f"{r['min_confidence']:g}", r))
+    if not lines:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    right = 1.1 * max([TARGET_MATCHES] + [p["mean_matches_az90"] for pts in lines.values() for _, p in pts])
+    for ax, key, target, title in ((axes[0], "mean_ra5_az90", TARGET_RA5, "RA-5"),
+                                   (axes[1], "mean_ra1_az90", TARGET_RA1, "RA-1")):
+        for matcher, pts in lines.items():
+            xs = [p["mean_matches_az90"] for _, p in pts]
+            ys = [p[key] for _, p in pts]
+            ax.plot(xs, ys, "o-", ms=4, lw=1, label=matcher)
+            for (label, p), x, y in zip(pts, xs, ys):
+                ax.annotate(f"{label} ({p['cells_az90_on_target']}/{p['cells_az90']})", (x, y), fontsize=6,
+                            xytext=(3, 3), textcoords="offset points")
+        ax.axvline(TARGET_MATCHES, color="0.5", ls="--", lw=0.8)
+        ax.axhline(target, color="0.5", ls="--", lw=0.8)
+        ax.set_ylim(0, 100)
+        ax.set_xlim(0, right)
+        ax.set_xlabel("mean matches / pair (cells >= 90 deg)", fontsize=8)
+        ax.set_ylabel(f"mean {title} % (cells >= 90 deg)", fontsize=8)
+        ax.set_title(f"{title}: label = confidence floor (cells on target)", fontsize=8)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{set_name}: operating points beyond 90 deg azimuth difference", fontsize=9)
+    fig.tight_layout()
+    with atomic_output(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def _sweep_markdown(sweep: Sequence[dict]) -> str:
+    lines = ["| set | matcher | confidence > | RA-1 % | RA-5 % | matches/pair | az >= 90: mean RA-1 % | "
+             "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in sweep:
+        hard = ([f"{r[k]:.1f}" for k in ("mean_ra1_az90", "mean_ra5_az90", "min_ra5_az90")]
+                + [f"{r['min_matches_az90']:.0f}", f"{r['cells_az90_on_target']} of {r['cells_az90']}"]
+                ) if "min_ra5_az90" in r else ["-"] * 5
+        lines.append(f"| {r['set']} | {r['matcher']} | {r['min_confidence']:g} | {r['ra1']:.1f} | {r['ra5']:.1f} | "
+                     f"{r['matches_per_pair']:.0f} | " + " | ".join(hard) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _markdown(head: Sequence[dict], notes: Sequence[str]) -> str:
     lines = ["| set | matcher | pairs | RA-1 % | RA-5 % | matches/pair | s/pair | az >= 90: mean RA-1 % | "
              "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
@@ -424,27 +559,33 @@ def evaluate(data: Sequence[str | os.PathLike], matchers: Sequence[str], out: st
             log.warning(note)
             notes.append(note)
             continue
-        built.append((spec if not spec.startswith(("onnx:", "ckpt:")) else f"{spec[:4]}:{Path(spec[5:]).stem}",
-                      matcher))
+        base, two_way = (spec[: -len(TWO_WAY_SUFFIX)], True) if spec.endswith(TWO_WAY_SUFFIX) else (spec, False)
+        label = base if not base.startswith(("onnx:", "ckpt:")) else f"{base[:4]}:{Path(base[5:]).stem}"
+        built.append((label + (TWO_WAY_SUFFIX if two_way else ""), matcher))
     if not built:
         raise InputError("--matcher: none of the requested matchers is available (" + "; ".join(notes) + ")")
     pairs: list[PairResult] = []
+    points: list[SweepPoint] = []
     for set_name, ds in datasets.items():
         for label, matcher in built:
-            pairs.extend(evaluate_matcher(ds, set_name, label, matcher, config))
+            pairs.extend(evaluate_matcher(ds, set_name, label, matcher, config, points))
     cells = aggregate(pairs, config.az_bin_deg, config.el_bin_deg)
     head = headline(cells)
+    sweep = sweep_table(points, config.az_bin_deg, config.el_bin_deg)
     out.mkdir(parents=True, exist_ok=True)
     _write_csv(out / "cells.csv", cells)
     _write_csv(out / "pairs.csv", [asdict(p) for p in pairs])
+    _write_csv(out / "sweep.csv", sweep)
     summary = {"config": asdict(config), "data": [str(d) for d in data], "matchers": [b[0] for b in built],
-               "headline": head, "notes": notes}
+               "headline": head, "sweep": sweep, "notes": notes}
     with atomic_output(out / "summary.json", suffix=".json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
     with atomic_output(out / "summary.md", suffix=".md") as tmp:
-        tmp.write_text(_markdown(head, notes))
+        tmp.write_text(_markdown(head, notes) + ("\nOperating points (matches above each confidence floor):\n\n"
+                                                 + _sweep_markdown(sweep) if sweep else ""))
     for set_name in datasets:
         plot_heatmaps(out / f"heatmap_{set_name}.png", cells, set_name, notes)
         plot_lit_ground(out / f"lit_{set_name}.png", pairs, set_name)
+        plot_sweep(out / f"sweep_{set_name}.png", head, sweep, set_name)
     log.info("eval report -> %s", out)
-    return {"cells": cells, "pairs": pairs, "headline": head, "notes": notes}
+    return {"cells": cells, "pairs": pairs, "headline": head, "sweep": sweep, "notes": notes}

@@ -45,7 +45,8 @@ class TrainConfig:
     cosine to ``lr * min_lr_ratio`` at ``steps``; ``fine_start`` the step from which the fine loss
     counts (coarse-first curriculum); ``curriculum_steps`` > 0 widens the largest sun azimuth
     difference of training pairs linearly from ``curriculum_start_deg`` to 180 deg over that many
-    steps (illumination curriculum); ``max_minutes`` stops this session of the run after that many
+    steps (illumination curriculum); ``hard_fraction`` of the pairs are drawn with sun azimuths at
+    least 90 deg apart (:data:`~training.data.HARD_AZIMUTH_DEG`; 0 = uniform draw); ``max_minutes`` stops this session of the run after that many
     minutes (checkpoint kept, resumable); ``time_budget_min`` is the wall time of the whole run
     (all sessions): the LR schedule and curriculum follow :func:`progress` and the run ends when
     the budget is spent (not deterministic, unlike a step-only run); ``val_every`` steps between
@@ -64,6 +65,7 @@ class TrainConfig:
     fine_start: int = 0
     curriculum_steps: int = 0
     curriculum_start_deg: float = 30.0
+    hard_fraction: float = 0.0
     seed: int = 0
     device: str = "cpu"
     threads: int = 2
@@ -96,6 +98,8 @@ class TrainConfig:
             raise InputError("--device cuda: no CUDA device is available")
         if not (self.loss.fine_ce_weight >= 0 and math.isfinite(self.loss.fine_ce_weight)):
             raise InputError(f"--fine-ce-weight {self.loss.fine_ce_weight}: must be a non-negative number")
+        if not 0.0 <= self.hard_fraction <= 1.0:
+            raise InputError(f"--hard-fraction {self.hard_fraction}: must lie in [0, 1]")
         if self.val_crop % 8:
             raise InputError(f"val_crop {self.val_crop}: must be a multiple of 8")
         self.data_config.validate()
@@ -350,7 +354,8 @@ def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) ->
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * lr_factor(step, cfg, frac)
             batch = sample_batch(source, rng, cfg.batch,
-                                 max_azimuth_difference=max_azimuth_difference(step, cfg, frac))
+                                 max_azimuth_difference=max_azimuth_difference(step, cfg, frac),
+                                 hard_fraction=cfg.hard_fraction)
             parts = train_step(model, batch, optimizer, cfg, step, gen)
             step += 1
             window.append(parts)
@@ -415,7 +420,7 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                 threads: int = 2, warmup: int = 200, val_every: int = 250, ckpt_every: int = 500,
                 ckpt_minutes: float = 4.0, max_minutes: float | None = None, time_budget_min: float | None = None,
                 fine_start: int = 0, fine_ce_weight: float = 0.0,
-                curriculum_steps: int = 0,
+                curriculum_steps: int = 0, hard_fraction: float = 0.0,
                 train_seeds: tuple[int, ...] = (1, 2, 3, 4), val_seed: int = 1000,
                 dem_size: int = 1024, val_pairs: int = 12, val_crop: int = 320,
                 cache_dir: str | None = None) -> dict[str, Any]:
@@ -433,6 +438,6 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                       resume=resume, seed=seed, threads=threads, warmup=warmup, val_every=val_every,
                       ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes, max_minutes=max_minutes,
                       time_budget_min=time_budget_min, fine_start=fine_start, curriculum_steps=curriculum_steps,
-                      data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
+                      hard_fraction=hard_fraction, data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
                       data_config=dcfg, loss=LossConfig(fine_ce_weight=fine_ce_weight))
     return train(cfg)

@@ -120,10 +120,11 @@ def read_matches_csv(path: str | os.PathLike) -> Matches:
 def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str | os.PathLike,
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
                 band: int | None = None, plot: str | os.PathLike | None = None,
-                overwrite: bool = False, threshold: float | None = None) -> Matches:
+                overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
-    ``model`` overrides the LoFTR model path. Images larger than ``max_size`` are read decimated."""
+    ``model`` overrides the LoFTR model path; ``two_way_fine`` refines LoFTR matches both ways
+    (:class:`~nacmosaic.match.loftr.LoftrPipeline`). Images larger than ``max_size`` are read decimated."""
     inputs = [path0, path1]
     out = check_output_path(out_csv, inputs, overwrite)
     plot_out = check_output_path(plot, inputs + [out_csv], overwrite) if plot is not None else None
@@ -136,6 +137,10 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
         options["model_path"] = str(model)
     if threshold is not None:
         options["threshold"] = threshold
+    if two_way_fine:
+        if matcher not in ("loftr",) and not matcher.startswith("onnx:"):
+            raise InputError(f"--two-way-fine applies to --matcher loftr, not {matcher!r}")
+        options["symmetric_fine"] = True
     m = get_matcher(matcher, **options)  # model errors before any reading
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)

@@ -26,7 +26,9 @@ test, and are dropped after it).
 
 Coordinates: coarse cell (c, r) sits at ``coarse_stride * (c, r) + coarse_offset`` pixels of the
 working image, (x, y) with (0, 0) the centre of the top-left pixel; the fine offset adds
-``(dx, dy) * (fine_window // 2) * fine_stride`` pixels to the image1 point. Points are mapped back to
+``(dx, dy) * (fine_window // 2) * fine_stride`` pixels to the image1 point. With
+``symmetric_fine`` the fine graph runs both ways (image1's cell placed in image0's window too) and
+the two displacements are averaged (:meth:`LoftrPipeline.fine_offsets`). Points are mapped back to
 the full-resolution input with :meth:`Matches.scaled`.
 """
 
@@ -310,7 +312,20 @@ class LoftrPipeline:
     turn cells + fine offsets into pixels. Subclasses supply the two network stages:
 
     - ``_run_coarse(t0, t1) -> (CoarseFeatures, state)``;
-    - ``_run_fine(state, i_ids, j_ids) -> (M, 3) ndarray`` of (dx, dy, std).
+    - ``_run_fine(state, i_ids, j_ids) -> (M, 3) ndarray`` of (dx, dy, std);
+    - ``_swap_state(state) -> state`` with the roles of image0 and image1 exchanged.
+
+    ``symmetric_fine`` (off by default; ``--two-way-fine``): refine every coarse match both ways and
+    average the two displacements. One way, the fine stage places image0's cell centre ``c0`` in image1's window
+    around ``c1``: displacement ``c1 + h e01 - c0`` (``h`` = half window in pixels, ``e01`` the
+    offset). The other way it places ``c1`` in image0's window: displacement ``c1 - (c0 + h e10)``.
+    Their mean gives ``point1 = c1 + h (e01 - e10) / 2`` for ``point0 = c0``. The two estimates come
+    from different windows, so their errors partly cancel; both displacements are taken as equal,
+    which holds to ``|J - I| * |h e10| / 2`` px where the local Jacobian ``J`` of the image0 -> image1
+    mapping departs from the identity (0.1 px for a 3 deg rotation and a 4 px offset). It lowers
+    the random part of each match's error, not the illumination-dependent bias (the bias flips
+    sign with the images' roles, so the mean keeps it); a mosaic averages thousands of matches per
+    pair, so ``build`` gains nothing from it (measured on the samples) and refines one way.
     """
 
     name = "loftr"
@@ -321,10 +336,11 @@ class LoftrPipeline:
     fixed_hw: tuple[int, int] | None = None  # set by graphs exported with static input shapes
     chunk = DEFAULT_CHUNK  # similarity rows held at once by the numpy dual softmax
 
-    def __init__(self, max_size: int, threshold: float, border_rm: int) -> None:
+    def __init__(self, max_size: int, threshold: float, border_rm: int, symmetric_fine: bool = False) -> None:
         self.max_size = int(max_size)
         self.threshold = float(threshold)
         self.border_rm = int(border_rm)
+        self.symmetric_fine = bool(symmetric_fine)
         if self.max_size < self.coarse_stride:
             raise InputError(f"--max-size {self.max_size} is smaller than the model's stride ({self.coarse_stride} px)")
         if not 0.0 <= self.threshold < 1.0:
@@ -335,6 +351,25 @@ class LoftrPipeline:
 
     def _run_fine(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:  # pragma: no cover
         raise NotImplementedError
+
+    def _swap_state(self, state):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _fine_checked(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:
+        expec = np.asarray(self._run_fine(state, i_ids, j_ids), np.float64)
+        if expec.ndim != 2 or expec.shape[0] != len(i_ids) or expec.shape[1] < 2:
+            raise ModelError(f"fine stage returned shape {expec.shape} for {len(i_ids)} matches")
+        return expec
+
+    def fine_offsets(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:
+        """(M, 2) offset (dx, dy) of each match's image1 point from its cell ``c1``, in half-window
+        units (multiply by ``(fine_window // 2) * fine_stride`` for pixels): the one-way fine
+        expectation, or with ``symmetric_fine`` the mean of both ways (see the class docstring)."""
+        forward = self._fine_checked(state, i_ids, j_ids)[:, :2]
+        if not self.symmetric_fine:
+            return forward
+        backward = self._fine_checked(self._swap_state(state), j_ids, i_ids)[:, :2]
+        return 0.5 * (forward - backward)
 
     def _cell_valid(self, valid: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
         stride, off = self.coarse_stride, self.coarse_offset
@@ -371,13 +406,11 @@ class LoftrPipeline:
         if len(i_ids) == 0:
             info.update(seconds=time.perf_counter() - t_start, seconds_coarse=t_coarse - t_start)
             return Matches.empty(**info)
-        expec = np.asarray(self._run_fine(state, i_ids, j_ids), np.float64)
-        if expec.ndim != 2 or expec.shape[0] != len(i_ids) or expec.shape[1] < 2:
-            raise ModelError(f"fine stage returned shape {expec.shape} for {len(i_ids)} matches")
+        offsets = self.fine_offsets(state, i_ids, j_ids)
         wc = pair.grid[1]
         p0 = cell_centres(i_ids, wc, self.coarse_stride, self.coarse_offset)
         half = (self.fine_window // 2) * self.fine_stride
-        p1 = cell_centres(j_ids, wc, self.coarse_stride, self.coarse_offset) + expec[:, :2] * half
+        p1 = cell_centres(j_ids, wc, self.coarse_stride, self.coarse_offset) + offsets * half
         keep = np.isfinite(p1).all(axis=1)
         xy = np.round(np.nan_to_num(p1)).astype(int)
         h, w = pair.valid1.shape
@@ -402,7 +435,7 @@ class LoftrOnnxMatcher(LoftrPipeline):
 
     def __init__(self, model_path: str | os.PathLike | None = None, max_size: int = 1024,
                  threshold: float | None = None, providers: list[str] | None = None,
-                 border_rm: int | None = None) -> None:
+                 border_rm: int | None = None, symmetric_fine: bool = False) -> None:
         import onnxruntime as ort
 
         self.manifest: ModelManifest = read_manifest(find_manifest(model_path))
@@ -411,7 +444,7 @@ class LoftrOnnxMatcher(LoftrPipeline):
         self.coarse_stride, self.fine_stride = m.coarse_stride, m.fine_stride
         self.fine_window, self.coarse_offset = m.fine_window, m.coarse_offset
         super().__init__(max_size, m.threshold if threshold is None else threshold,
-                         m.border_rm if border_rm is None else border_rm)
+                         m.border_rm if border_rm is None else border_rm, symmetric_fine)
         providers = list(providers) if providers else ["CPUExecutionProvider"]
         self._coarse = self._session(ort, m.coarse, providers)
         self._fine = self._session(ort, m.fine, providers)
@@ -467,8 +500,16 @@ class LoftrOnnxMatcher(LoftrPipeline):
                 raise ModelError(f"{self.manifest.fine}: fine graph input {name!r} is not produced by the coarse graph")
         return self._fine.run(None, feeds)[0]
 
+    def _swap_state(self, state):
+        # the fine graph's per-image inputs come in pairs named ...0 / ...1 (feat_f0, feat_f1)
+        swapped = dict(state)
+        for name in state:
+            if name.endswith("0") and name[:-1] + "1" in state:
+                swapped[name], swapped[name[:-1] + "1"] = state[name[:-1] + "1"], state[name]
+        return swapped
+
 
 @register_matcher("loftr")
 def _make_loftr(**options) -> LoftrOnnxMatcher:
-    allowed = ("model_path", "max_size", "threshold", "providers", "border_rm")
+    allowed = ("model_path", "max_size", "threshold", "providers", "border_rm", "symmetric_fine")
     return LoftrOnnxMatcher(**{k: v for k, v in options.items() if k in allowed and v is not None})
