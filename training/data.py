@@ -242,8 +242,8 @@ class MapPairSource:
         origin0/1: the map pixel (x, y) of each crop's pixel (0, 0)).
         With ``azimuth_difference`` (deg) the observation map is the one whose azimuth differs from
         the anchor's by that much (any elevation); else one whose azimuth differs by
-        ``min_azimuth_difference`` to ``max_azimuth_difference`` (the nearest bound when no
-        observation map lies between)."""
+        ``min_azimuth_difference`` to ``max_azimuth_difference`` (each bound is dropped when no
+        observation map meets it)."""
         cfg, s = self.cfg, self.cfg.crop
         for _ in range(50):
             m = self.maps[int(rng.integers(len(self.maps)))]

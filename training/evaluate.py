@@ -141,16 +141,24 @@ class TorchLoftrMatcher(LoftrPipeline):
 TWO_WAY_SUFFIX = "+2way"
 
 
+def split_two_way(spec: str) -> tuple[str, bool]:
+    """``(base spec, two-way?)``: ``loftr+2way`` -> ``("loftr", True)``."""
+    if spec.endswith(TWO_WAY_SUFFIX):
+        return spec[: -len(TWO_WAY_SUFFIX)], True
+    return spec, False
+
+
 def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher | None, str]:
     """Build the matcher named by ``spec``: ``loftr`` (bundled ONNX), ``sift``, ``lightglue``,
     ``onnx:PATH`` or ``ckpt:PATH``; a LoFTR spec ending in ``+2way`` refines its matches both ways
     (:class:`~nacmosaic.match.loftr.LoftrPipeline`). Returns ``(matcher, note)``; an optional
     baseline that is not installed (``lightglue``, or ``loftr`` without a bundled model) gives
     ``(None, why)``."""
-    if spec.endswith(TWO_WAY_SUFFIX):
-        base = spec[: -len(TWO_WAY_SUFFIX)]
+    base, two_way = split_two_way(spec)
+    if two_way:
         if not (base == "loftr" or base.startswith(("onnx:", "ckpt:"))):
-            raise InputError(f"--matcher {spec}: {TWO_WAY_SUFFIX} applies to LoFTR matchers (loftr, onnx:PATH, ckpt:PATH)")
+            raise InputError(f"--matcher {spec}: {TWO_WAY_SUFFIX} applies to LoFTR matchers "
+                             "(loftr, onnx:PATH, ckpt:PATH)")
         matcher, note = make_matcher(base, config)
         if matcher is not None:
             matcher.symmetric_fine = True
@@ -495,16 +503,21 @@ def plot_sweep(path: Path, head: Sequence[dict], sweep: Sequence[dict], set_name
     plt.close(fig)
 
 
+def _hard_columns(row: dict) -> list[str]:
+    """The five beyond-90-deg cells of a :func:`headline` / :func:`sweep_table` row, or dashes."""
+    if "min_ra5_az90" not in row:
+        return ["-"] * 5
+    return ([f"{row[k]:.1f}" for k in ("mean_ra1_az90", "mean_ra5_az90", "min_ra5_az90")]
+            + [f"{row['min_matches_az90']:.0f}", f"{row['cells_az90_on_target']} of {row['cells_az90']}"])
+
+
 def _sweep_markdown(sweep: Sequence[dict]) -> str:
     lines = ["| set | matcher | confidence > | RA-1 % | RA-5 % | matches/pair | az >= 90: mean RA-1 % | "
              "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in sweep:
-        hard = ([f"{r[k]:.1f}" for k in ("mean_ra1_az90", "mean_ra5_az90", "min_ra5_az90")]
-                + [f"{r['min_matches_az90']:.0f}", f"{r['cells_az90_on_target']} of {r['cells_az90']}"]
-                ) if "min_ra5_az90" in r else ["-"] * 5
         lines.append(f"| {r['set']} | {r['matcher']} | {r['min_confidence']:g} | {r['ra1']:.1f} | {r['ra5']:.1f} | "
-                     f"{r['matches_per_pair']:.0f} | " + " | ".join(hard) + " |")
+                     f"{r['matches_per_pair']:.0f} | " + " | ".join(_hard_columns(r)) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -513,11 +526,9 @@ def _markdown(head: Sequence[dict], notes: Sequence[str]) -> str:
              "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for h in head:
-        hard = ([f"{h[k]:.1f}" for k in ("mean_ra1_az90", "mean_ra5_az90", "min_ra5_az90")]
-                + [f"{h['min_matches_az90']:.0f}", f"{h['cells_az90_on_target']} of {h['cells_az90']}"]
-                ) if "min_ra5_az90" in h else ["-"] * 5
         lines.append(f"| {h['set']} | {h['matcher']} | {h['pairs']} | {h['ra1']:.1f} | {h['ra5']:.1f} | "
-                     f"{h['matches_per_pair']:.0f} | {h['seconds_per_pair']:.2f} | " + " | ".join(hard) + " |")
+                     f"{h['matches_per_pair']:.0f} | {h['seconds_per_pair']:.2f} | "
+                     + " | ".join(_hard_columns(h)) + " |")
     lines += [f"\n- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 
@@ -559,7 +570,7 @@ def evaluate(data: Sequence[str | os.PathLike], matchers: Sequence[str], out: st
             log.warning(note)
             notes.append(note)
             continue
-        base, two_way = (spec[: -len(TWO_WAY_SUFFIX)], True) if spec.endswith(TWO_WAY_SUFFIX) else (spec, False)
+        base, two_way = split_two_way(spec)
         label = base if not base.startswith(("onnx:", "ckpt:")) else f"{base[:4]}:{Path(base[5:]).stem}"
         built.append((label + (TWO_WAY_SUFFIX if two_way else ""), matcher))
     if not built:

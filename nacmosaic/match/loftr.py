@@ -315,9 +315,9 @@ class LoftrPipeline:
     - ``_run_fine(state, i_ids, j_ids) -> (M, 3) ndarray`` of (dx, dy, std);
     - ``_swap_state(state) -> state`` with the roles of image0 and image1 exchanged.
 
-    ``symmetric_fine`` (off by default; ``--two-way-fine``): refine every coarse match both ways and
-    average the two displacements. One way, the fine stage places image0's cell centre ``c0`` in image1's window
-    around ``c1``: displacement ``c1 + h e01 - c0`` (``h`` = half window in pixels, ``e01`` the
+    ``symmetric_fine`` (off by default; ``--two-way-fine``): refine every coarse match both ways
+    and average the two displacements. One way, the fine stage places image0's cell centre ``c0``
+    in image1's window around ``c1``: displacement ``c1 + h e01 - c0`` (``h`` = half window in pixels, ``e01`` the
     offset). The other way it places ``c1`` in image0's window: displacement ``c1 - (c0 + h e10)``.
     Their mean gives ``point1 = c1 + h (e01 - e10) / 2`` for ``point0 = c0``. The two estimates come
     from different windows, so their errors partly cancel; both displacements are taken as equal,
