@@ -369,13 +369,29 @@ def _write_csv(path: Path, rows: Sequence[dict]) -> None:
                 writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
-def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequence[str] = ()) -> None:
-    """Heat-map figure of one set: a row of panels (RA-1, RA-5, matches, seconds) per matcher, azimuth
-    difference across and elevation difference down, every cell annotated with its value."""
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (reports are written, never shown)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save_figure(fig, path: Path) -> None:
+    """Write ``fig`` to the PNG ``path`` atomically and release it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_output(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequence[str] = ()) -> None:
+    """Heat-map figure of one set: a row of panels (RA-1, RA-5, matches, seconds) per matcher, azimuth
+    difference across and elevation difference down, every cell annotated with its value."""
+    plt = _pyplot()
 
     rs = [r for r in rows if r["set"] == set_name]
     matchers = list(dict.fromkeys(r["matcher"] for r in rs))
@@ -419,9 +435,7 @@ def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequen
     caption = f"{set_name}" + ("  |  " + "; ".join(notes) if notes else "")
     fig.suptitle(caption, fontsize=9)
     fig.tight_layout()
-    with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save_figure(fig, path)
 
 
 def plot_lit_ground(path: Path, results: Sequence[PairResult], set_name: str, min_az: float = 90.0) -> None:
@@ -429,10 +443,7 @@ def plot_lit_ground(path: Path, results: Sequence[PairResult], set_name: str, mi
     against the lit ground the pair shares (:func:`lit_shared_cells`), one panel per matcher, points
     coloured by azimuth difference; the dashed lines mark the target's 240 correct matches (80 % of
     300) and, on the diagonal, one correct match per lit shared cell."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     rs = [r for r in results if r.set == set_name and r.az_diff >= min_az]
     matchers = list(dict.fromkeys(r.matcher for r in rs))
@@ -453,9 +464,7 @@ def plot_lit_ground(path: Path, results: Sequence[PairResult], set_name: str, mi
     axes[0][0].set_ylabel("matches under 5 px / pair", fontsize=8)
     fig.colorbar(sc, ax=axes[0].tolist(), label="azimuth difference (deg)")
     fig.suptitle(f"{set_name}: pairs with azimuth difference >= {min_az:g} deg", fontsize=9)
-    with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save_figure(fig, path)
 
 
 def plot_sweep(path: Path, head: Sequence[dict], sweep: Sequence[dict], set_name: str) -> None:
@@ -463,10 +472,7 @@ def plot_sweep(path: Path, head: Sequence[dict], sweep: Sequence[dict], set_name
     cells against their mean matches per pair, one line per matcher from its own threshold (the
     headline) through the confidence floors of the sweep; each point is labelled with its floor and
     the cells on target. Dashed lines: the target's 300 matches, RA-5 80 % and RA-1 50 %."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     lines = {}
     for h in head:
@@ -498,9 +504,7 @@ def plot_sweep(path: Path, head: Sequence[dict], sweep: Sequence[dict], set_name
     axes[0].legend(fontsize=7)
     fig.suptitle(f"{set_name}: operating points beyond 90 deg azimuth difference", fontsize=9)
     fig.tight_layout()
-    with atomic_output(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save_figure(fig, path)
 
 
 def _hard_columns(row: dict) -> list[str]:

@@ -117,6 +117,10 @@ def read_matches_csv(path: str | os.PathLike) -> Matches:
     return Matches(rows[:, :2], rows[:, 2:4], rows[:, 4])
 
 
+def _is_loftr(matcher: str) -> bool:
+    return matcher == "loftr" or matcher.startswith("onnx:")
+
+
 def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str | os.PathLike,
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
                 band: int | None = None, plot: str | os.PathLike | None = None,
@@ -132,13 +136,13 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
         raise InputError(f"--max-size {max_size} must be at least 8 pixels")
     options = {"max_size": max_size}
     if model is not None:
-        if matcher not in ("loftr",) and not matcher.startswith("onnx:"):
+        if not _is_loftr(matcher):
             raise InputError(f"--model applies to --matcher loftr, not {matcher!r}")
         options["model_path"] = str(model)
     if threshold is not None:
         options["threshold"] = threshold
     if two_way_fine:
-        if matcher not in ("loftr",) and not matcher.startswith("onnx:"):
+        if not _is_loftr(matcher):
             raise InputError(f"--two-way-fine applies to --matcher loftr, not {matcher!r}")
         options["symmetric_fine"] = True
     m = get_matcher(matcher, **options)  # model errors before any reading
