@@ -34,7 +34,8 @@ def register(app: typer.Typer) -> None:
         batch: int = typer.Option(4, "--batch", help="Pairs per step."),
         lr: float = typer.Option(1e-3, "--lr", help="Peak learning rate (warm-up then cosine)."),
         init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint (ours or official "
-                                            "LoFTR for --config full)."),
+                                            "LoFTR for --config full), an exported model (its .json "
+                                            "manifest or .onnx graph) or 'bundled' (the shipped weights)."),
         device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
         resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
         seed: int = typer.Option(0, "--seed", help="Random seed (batches, augmentation, init)."),

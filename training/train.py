@@ -32,7 +32,8 @@ from training.checkpoint import load_checkpoint, save_checkpoint
 from training.data import DataConfig, MapPairSource, build_source, chance_ra, collate, procedural_maps, \
     sample_batch, validation_pairs
 from training.losses import LossConfig, loftr_loss
-from training.model import FINE_WINDOW, MODEL_CONFIGS, build_model, count_parameters, fine_expectation
+from training.model import FINE_WINDOW, MODEL_CONFIGS, LoFTRMatcher, build_model, count_parameters, fine_expectation
+from training.onnx_import import is_onnx_init, model_from_onnx
 from training.supervision import coarse_targets, fine_targets
 from training.tblog import ScalarLog
 
@@ -244,6 +245,22 @@ def _config_record(cfg: TrainConfig) -> str:
     return json.dumps(asdict(cfg), sort_keys=True, default=str)
 
 
+#: training crops whose backbone statistics re-split the BatchNorms folded into an exported model
+CALIBRATION_PAIRS = 16
+
+
+def _model_from_export(cfg: TrainConfig, source) -> LoFTRMatcher:
+    """``--init`` names an exported (ONNX) model: rebuild it in torch, BatchNorm statistics measured
+    on augmented training crops (a generator of its own, so the run's random stream is unchanged)."""
+    batch = sample_batch(source, np.random.default_rng(cfg.seed + 99991), CALIBRATION_PAIRS, augment=True)
+    model = model_from_onnx(cfg.init, torch.cat([batch.image0, batch.image1]))
+    want = MODEL_CONFIGS.get(cfg.model)
+    if want is not None and want != model.config:
+        raise ModelError(f"{cfg.init}: exported model config {model.config_name!r} does not match the "
+                         f"requested config {cfg.model!r}")
+    return model
+
+
 def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) -> dict[str, Any]:
     """Run (or resume) a training run into ``cfg.out``; returns a summary dict.
 
@@ -271,12 +288,16 @@ def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) ->
     else:
         ck = None
         start = 0
-        if cfg.init is not None:
+        if is_onnx_init(cfg.init):
+            if source is None:
+                source = build_source(cfg.data_config, data=cfg.data, dem=cfg.dem)
+            model = _model_from_export(cfg, source)
+        elif cfg.init is not None:
             model, _ = load_checkpoint(cfg.init, expect_config=cfg.model)
-            # our supervision puts coarse cell (c, r) on pixel 8 (c, r), whatever the initial weights
-            model.coarse_offset = 0.0
         else:
             model = build_model(cfg.model)
+        # our supervision puts coarse cell (c, r) on pixel 8 (c, r), whatever the initial weights
+        model.coarse_offset = 0.0
     model.to(dev).train()
     decay = [p for n, p in model.named_parameters() if p.dim() > 1]
     no_decay = [p for n, p in model.named_parameters() if p.dim() <= 1]
