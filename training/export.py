@@ -70,12 +70,46 @@ def output_paths(out_path: str | os.PathLike) -> dict[str, Path]:
             "sidecar": stem.with_name(stem.name + ".json")}
 
 
-def _sample(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+def tracing_sample(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     """A textured, translated sample pair, so that the trace sees real matches."""
     g = torch.Generator().manual_seed(0)
     base = torch.rand(1, 1, height // 4 + 4, width // 4 + 4, generator=g)
     big = torch.nn.functional.interpolate(base, scale_factor=4, mode="bilinear", align_corners=False)
     return big[..., :height, :width].contiguous(), big[..., 8:height + 8, 5:width + 5].contiguous()
+
+
+@torch.no_grad()
+def torch_reference(model: LoFTRMatcher, image0: torch.Tensor, image1: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The torch outputs the two graphs must reproduce on one pair (model in eval mode): coarse
+    features ``fc0``/``fc1``, confidence ``conf``, fine features ``ff0``/``ff1``, every mutual
+    nearest neighbour (``b``, ``i``, ``j``; no threshold, no border) and its fine offsets ``expec``."""
+    hc, wc = image0.shape[2] // COARSE_STRIDE, image0.shape[3] // COARSE_STRIDE
+    conf, _, _ = model.forward_coarse(image0, image1)
+    fc0, fc1, ff0, ff1 = model.forward_coarse_features(image0, image1)
+    b, i, j, _ = coarse_matches(conf, hc, wc, 0.0, 0)
+    expec = model.forward_fine(ff0, ff1, b, i, j)
+    return {"image0": image0, "image1": image1, "conf": conf, "fc0": fc0, "fc1": fc1, "ff0": ff0, "ff1": ff1,
+            "b": b, "i": i, "j": j, "expec": expec}
+
+
+def onnx_parity(ref: dict[str, torch.Tensor], coarse_path: Path, fine_path: Path, temperature: float) -> dict[str, float]:
+    """Largest |ONNX - torch| per output: coarse features, the confidence recomputed from the ONNX
+    features in numpy (as the app does), fine features, and fine offsets (the fine graph fed the
+    torch fine features, so each graph is checked on its own). ``ref`` from :func:`torch_reference`."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    sc = ort.InferenceSession(str(coarse_path), opts, providers=["CPUExecutionProvider"])
+    sf = ort.InferenceSession(str(fine_path), opts, providers=["CPUExecutionProvider"])
+    o_c0, o_c1, o_f0, o_f1 = sc.run(None, {"image0": ref["image0"].numpy(), "image1": ref["image1"].numpy()})
+    o_conf = coarse_confidence_rows(CoarseFeatures(o_c0[0], o_c1[0], temperature))
+    (o_exp,) = sf.run(None, {"feat_f0": ref["ff0"].numpy(), "feat_f1": ref["ff1"].numpy(), "b_ids": ref["b"].numpy(),
+                             "i_ids": ref["i"].numpy(), "j_ids": ref["j"].numpy()})
+    return {"feat_c": float(max(np.abs(o_c0 - ref["fc0"].numpy()).max(), np.abs(o_c1 - ref["fc1"].numpy()).max())),
+            "conf": float(np.abs(o_conf - ref["conf"][0].numpy()).max()),
+            "feat_f": float(np.abs(o_f0 - ref["ff0"].numpy()).max()),
+            "expec_f": float(np.abs(o_exp - ref["expec"].numpy()).max())}
 
 
 def _export(module: nn.Module, args: tuple, path: Path, input_names, output_names, dynamic_axes) -> None:
@@ -90,8 +124,6 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
     """Export to ``<stem>.coarse.onnx``, ``<stem>.fine.onnx`` and ``<stem>.json`` (see the module
     docstring). ``height``/``width`` (pixels, multiples of 8) size the tracing sample; the graphs
     accept other sizes. Returns the sidecar dict plus the three paths."""
-    import onnxruntime as ort
-
     from nacmosaic.models import sha256_file
 
     if height % COARSE_STRIDE or width % COARSE_STRIDE or min(height, width) < 4 * COARSE_STRIDE:
@@ -110,16 +142,12 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
         check_output_path(p, [], overwrite)
     was_training = model.training
     model = model.cpu().eval()
-    im0, im1 = _sample(height, width)
-    hc, wc = height // COARSE_STRIDE, width // COARSE_STRIDE
+    im0, im1 = tracing_sample(height, width)
     try:
-        with torch.no_grad():
-            conf, _, _ = model.forward_coarse(im0, im1)
-            fc0, fc1, ff0, ff1 = model.forward_coarse_features(im0, im1)
-            b, i, j, _ = coarse_matches(conf, hc, wc, 0.0, 0)
-            if b.numel() < 2:
-                raise ModelError("export: the tracing sample produced fewer than 2 coarse matches")
-            expec = model.forward_fine(ff0, ff1, b, i, j)
+        ref = torch_reference(model, im0, im1)
+        if ref["b"].numel() < 2:
+            raise ModelError("export: the tracing sample produced fewer than 2 coarse matches")
+        ff0, ff1, b, i, j = ref["ff0"], ref["ff1"], ref["b"], ref["i"], ref["j"]
         with atomic_output(paths["coarse"]) as tmp:
             _export(_Coarse(model), (im0, im1), tmp, ["image0", "image1"], COARSE_OUTPUTS,
                     {"image0": {2: "height", 3: "width"}, "image1": {2: "height", 3: "width"},
@@ -133,18 +161,8 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
     finally:
         # the exporter switches the module's mode: restore it
         model.train(was_training)
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    sc = ort.InferenceSession(str(paths["coarse"]), opts, providers=["CPUExecutionProvider"])
-    sf = ort.InferenceSession(str(paths["fine"]), opts, providers=["CPUExecutionProvider"])
-    o_c0, o_c1, o_f0, o_f1 = sc.run(None, {"image0": im0.numpy(), "image1": im1.numpy()})
     temperature = float(model.config["match"]["temperature"])
-    o_conf = coarse_confidence_rows(CoarseFeatures(o_c0[0], o_c1[0], temperature))
-    (o_exp,) = sf.run(None, {"feat_f0": ff0.numpy(), "feat_f1": ff1.numpy(), "b_ids": b.numpy(),
-                             "i_ids": i.numpy(), "j_ids": j.numpy()})
-    diff = {"feat_c": float(max(np.abs(o_c0 - fc0.numpy()).max(), np.abs(o_c1 - fc1.numpy()).max())),
-            "conf": float(np.abs(o_conf - conf[0].numpy()).max()), "feat_f": float(np.abs(o_f0 - ff0.numpy()).max()),
-            "expec_f": float(np.abs(o_exp - expec.numpy()).max())}
+    diff = onnx_parity(ref, paths["coarse"], paths["fine"], temperature)
     summary = config_summary(model)
     sidecar = {
         "format": "nacmosaic-loftr-onnx", "version": VERSION, "name": model.config_name,

@@ -35,13 +35,14 @@ from torch import Tensor, nn
 
 from nacmosaic.errors import ModelError
 from nacmosaic.models import find_manifest, read_manifest
+from training.export import onnx_parity, torch_reference, tracing_sample
 from training.model import LoFTRMatcher, build_model
 
 log = logging.getLogger(__name__)
 
 #: ``--init`` value that names the model bundled with the package
 BUNDLED = "bundled"
-#: largest |torch - ONNX| accepted on the sample pair's coarse and fine features
+#: largest |torch - ONNX| accepted on the sample pair (any output of :func:`onnx_parity`)
 PARITY_TOLERANCE = 1e-3
 
 _NAMED_PREFIX = "model."
@@ -57,7 +58,7 @@ def is_onnx_init(init: str | os.PathLike | None) -> bool:
     return p.suffix.lower() in (".json", ".onnx") or p.is_dir()
 
 
-def _module_path(node_name: str, model: nn.Module) -> str | None:
+def _module_path(node_name: str, names: dict[str, nn.Module]) -> str | None:
     """``/backbone/layer2/layer2.0/conv1/Conv`` -> ``backbone.layer2.0.conv1`` if that module exists.
 
     A Sequential child's scope repeats its parent's name (``layer2/layer2.0``); a ModuleList child
@@ -71,7 +72,6 @@ def _module_path(node_name: str, model: nn.Module) -> str | None:
     candidates = [".".join(parts)]
     if parts:
         candidates.append(".".join([*parts[:-1], re.sub(r"_\d+$", "", parts[-1])]))
-    names = dict(model.named_modules())
     for cand in candidates:
         if cand in names:
             return cand
@@ -145,7 +145,7 @@ def _graph_tensors(path: Path, model: nn.Module) -> tuple[dict[str, np.ndarray],
         anon = [i for i in node.input if i in inits and not i.startswith(_NAMED_PREFIX)]
         if not anon or node.op_type not in ("Conv", "MatMul"):
             continue
-        where = _module_path(node.name, model)
+        where = _module_path(node.name, mods)
         if where is None:
             raise ModelError(f"{path}: node {node.name} matches no module of the model config")
         mod = mods[where]
@@ -167,10 +167,9 @@ def _graph_tensors(path: Path, model: nn.Module) -> tuple[dict[str, np.ndarray],
 
 @torch.no_grad()
 def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray, np.ndarray]],
-                         images: Tensor) -> list[str]:
+                         images: Tensor) -> None:
     """Split each folded convolution into conv + BatchNorm, then re-centre every BatchNorm on the
-    statistics of its input over ``images`` (N, 1, H, W) float32 [0, 1] (see the module docstring).
-    Returns the paths of the BatchNorms that were re-split from a folded convolution."""
+    statistics of its input over ``images`` (N, 1, H, W) float32 [0, 1] (see the module docstring)."""
     mods = dict(model.named_modules())
     bn_of = _batchnorm_after(model, list(folded))
     for conv_path, (weight, bias) in folded.items():
@@ -214,34 +213,6 @@ def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray
         bn.weight.copy_((gamma * new_sd / old_sd).float())
         bn.running_mean.copy_(mean.float())
         bn.running_var.copy_(var.float())
-    return list(bn_of.values())
-
-
-def _check_parity(model: LoFTRMatcher, coarse_path: Path, fine_path: Path, manifest: Path) -> float:
-    """Largest |torch - ONNX| over the coarse graph's four outputs and the fine offsets on a sample."""
-    import onnxruntime as ort
-
-    from training.export import _sample
-    from training.model import COARSE_STRIDE, coarse_matches
-
-    img0, img1 = _sample(96, 128)
-    hc, wc = img0.shape[2] // COARSE_STRIDE, img0.shape[3] // COARSE_STRIDE
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    coarse = ort.InferenceSession(str(coarse_path), opts, providers=["CPUExecutionProvider"])
-    fine = ort.InferenceSession(str(fine_path), opts, providers=["CPUExecutionProvider"])
-    with torch.no_grad():
-        ours = model.forward_coarse_features(img0, img1)
-        theirs = coarse.run(None, {"image0": img0.numpy(), "image1": img1.numpy()})
-        worst = max(float(np.abs(a.numpy() - b).max()) for a, b in zip(ours, theirs))
-        conf, _, _ = model.forward_coarse(img0, img1)
-        b_ids, i_ids, j_ids, _ = coarse_matches(conf, hc, wc, 0.0, 0)
-        if len(i_ids) == 0:
-            raise ModelError(f"{manifest}: the parity sample gave no coarse matches to check the fine graph")
-        e_ours = model.forward_fine(ours[2], ours[3], b_ids, i_ids, j_ids).numpy()
-        e_theirs = fine.run(None, {"feat_f0": theirs[2], "feat_f1": theirs[3], "b_ids": b_ids.numpy(),
-                                   "i_ids": i_ids.numpy(), "j_ids": j_ids.numpy()})[0]
-    return max(worst, float(np.abs(e_ours - e_theirs).max()))
 
 
 def model_from_onnx(init: str | os.PathLike, calibration: Tensor) -> LoFTRMatcher:
@@ -272,17 +243,13 @@ def model_from_onnx(init: str | os.PathLike, calibration: Tensor) -> LoFTRMatche
     with torch.no_grad():
         for key, value in params.items():
             state[key].copy_(torch.from_numpy(np.array(value)))
-    rebuilt = set(params) | {f"{c}.weight" for c in folded}
-    for bn in _calibrate_batchnorm(model, folded, calibration):
-        rebuilt |= {f"{bn}.{n}" for n in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")}
-    untouched = [k for k in state if k not in rebuilt and not k.endswith("num_batches_tracked")]
-    if untouched:
-        # parameters no graph reads (e.g. a projection the exported forward never calls) keep their
-        # fresh initial values; the parity check below proves they do not change the output
-        log.info("%s: %d tensors not in the graphs keep their initial values: %s", manifest.path,
-                 len(untouched), ", ".join(untouched[:6]))
+    _calibrate_batchnorm(model, folded, calibration)
     model.eval()
-    diff = _check_parity(model, manifest.coarse, manifest.fine, manifest.path)
+    ref = torch_reference(model, *tracing_sample(96, 128))
+    if ref["b"].numel() == 0:
+        raise ModelError(f"{manifest.path}: the parity sample gave no coarse matches to check the fine graph")
+    parity = onnx_parity(ref, manifest.coarse, manifest.fine, float(model.config["match"]["temperature"]))
+    diff = max(parity.values())
     if diff > PARITY_TOLERANCE:
         raise ModelError(f"{manifest.path}: rebuilt torch model differs from the ONNX graphs by {diff:.2g} "
                          f"(tolerance {PARITY_TOLERANCE:g})")
