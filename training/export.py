@@ -84,8 +84,8 @@ def torch_reference(model: LoFTRMatcher, image0: torch.Tensor, image1: torch.Ten
     features ``fc0``/``fc1``, confidence ``conf``, fine features ``ff0``/``ff1``, every mutual
     nearest neighbour (``b``, ``i``, ``j``; no threshold, no border) and its fine offsets ``expec``."""
     hc, wc = image0.shape[2] // COARSE_STRIDE, image0.shape[3] // COARSE_STRIDE
-    conf, _, _ = model.forward_coarse(image0, image1)
     fc0, fc1, ff0, ff1 = model.forward_coarse_features(image0, image1)
+    conf = model.coarse_confidence(fc0, fc1)
     b, i, j, _ = coarse_matches(conf, hc, wc, 0.0, 0)
     expec = model.forward_fine(ff0, ff1, b, i, j)
     return {"image0": image0, "image1": image1, "conf": conf, "fc0": fc0, "fc1": fc1, "ff0": ff0, "ff1": ff1,

@@ -305,9 +305,13 @@ class LoFTRMatcher(nn.Module):
         image0's row-major 1/8 cells, columns image1's), and ``feat_f0``, ``feat_f1``.
         """
         fc0, fc1, ff0, ff1 = self.forward_coarse_features(image0, image1)
-        sim = torch.einsum("blc,bsc->bls", fc0, fc1) / self.config["match"]["temperature"]
-        conf = F.softmax(sim, dim=1) * F.softmax(sim, dim=2)
-        return conf, ff0, ff1
+        return self.coarse_confidence(fc0, fc1), ff0, ff1
+
+    def coarse_confidence(self, feat_c0: Tensor, feat_c1: Tensor) -> Tensor:
+        """Dual-softmax confidence (B, L, L) of the coarse matching features (B, L, C) of
+        :meth:`forward_coarse_features`."""
+        sim = torch.einsum("blc,bsc->bls", feat_c0, feat_c1) / self.config["match"]["temperature"]
+        return F.softmax(sim, dim=1) * F.softmax(sim, dim=2)
 
     # ------------------------------------------------------------------ fine
     def _windows(self, feat: Tensor, b_ids: Tensor, ids: Tensor) -> Tensor:

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from nacmosaic.errors import ModelError
 from nacmosaic.models import find_manifest, read_manifest
 from training.export import onnx_parity, torch_reference, tracing_sample
-from training.model import LoFTRMatcher, build_model
+from training.model import MODEL_CONFIGS, LoFTRMatcher, build_model
 
 log = logging.getLogger(__name__)
 
@@ -215,18 +215,23 @@ def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray
         bn.running_var.copy_(var.float())
 
 
-def model_from_onnx(init: str | os.PathLike, calibration: Tensor) -> LoFTRMatcher:
+def model_from_onnx(init: str | os.PathLike, calibration: Tensor, expect_config: str | None = None) -> LoFTRMatcher:
     """A torch model (eval mode) with the weights of an exported model.
 
     ``init``: :data:`BUNDLED`, a manifest (``*.json``), one of its graphs or a folder holding one.
     ``calibration``: (N, 1, H, W) float32 [0, 1] training-like images for the BatchNorm statistics.
-    Raises :class:`ModelError` if the graphs do not fit their config or the rebuilt model differs
-    from ONNX Runtime by more than :data:`PARITY_TOLERANCE`.
+    ``expect_config``: a config name the manifest's config must equal (checked before any work).
+    Raises :class:`ModelError` if the graphs do not fit their config, the config is not
+    ``expect_config``, or the rebuilt model differs from ONNX Runtime by more than
+    :data:`PARITY_TOLERANCE`.
     """
     manifest = read_manifest(find_manifest(None if str(init) == BUNDLED else init))
     manifest.verify()
     if not manifest.config:
         raise ModelError(f"{manifest.path}: manifest holds no model config to rebuild the network from")
+    if expect_config is not None and MODEL_CONFIGS.get(expect_config) != manifest.config:
+        raise ModelError(f"{manifest.path}: exported model config {manifest.name!r} does not match the "
+                         f"requested config {expect_config!r}")
     try:
         model = build_model(manifest.config)
     except (ModelError, KeyError, TypeError, ValueError) as err:

@@ -253,12 +253,7 @@ def _model_from_export(cfg: TrainConfig, source) -> LoFTRMatcher:
     """``--init`` names an exported (ONNX) model: rebuild it in torch, BatchNorm statistics measured
     on augmented training crops (a generator of its own, so the run's random stream is unchanged)."""
     batch = sample_batch(source, np.random.default_rng(cfg.seed + 99991), CALIBRATION_PAIRS, augment=True)
-    model = model_from_onnx(cfg.init, torch.cat([batch.image0, batch.image1]))
-    want = MODEL_CONFIGS.get(cfg.model)
-    if want is not None and want != model.config:
-        raise ModelError(f"{cfg.init}: exported model config {model.config_name!r} does not match the "
-                         f"requested config {cfg.model!r}")
-    return model
+    return model_from_onnx(cfg.init, torch.cat([batch.image0, batch.image1]), expect_config=cfg.model)
 
 
 def train(cfg: TrainConfig, source=None, val_pairs: list[dict] | None = None) -> dict[str, Any]:
