@@ -316,6 +316,8 @@ def validate(inputs: Sequence[Path], output: Path, config: BuildConfig) -> None:
     get_blender(config.compose.blend)
     if not config.search_margin_m >= 0:
         raise InputError(f"--search-margin {config.search_margin_m}: must be >= 0 metres")
+    if config.registration.refine_passes < 1:
+        raise InputError(f"--refine-passes {config.registration.refine_passes}: must be at least 1")
     all_inputs = list(inputs) + ([Path(config.reference)] if config.reference else [])
     check_output_path(output, all_inputs, config.overwrite)
     for side in (report_path(output), preview_path(output)):

@@ -32,6 +32,8 @@ def register(app: typer.Typer) -> None:
         tile: int = typer.Option(1024, help="Compositing tile size in pixels (memory grows with its square)."),
         working_size: int = typer.Option(1024, "--working-size", help="Longest side (px) an overlap is matched at."),
         min_inliers: int = typer.Option(25, "--min-inliers", help="Reject pairs with fewer inliers."),
+        refine_passes: int = typer.Option(2, "--refine-passes", help="Rounds of full-resolution matching per "
+                                          "pair, each after warping by the last fit (1 = faster, less precise)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
     ) -> None:
         """Register frames across sun angles and write a seamless georeferenced mosaic (COG), with
@@ -52,7 +54,7 @@ def register(app: typer.Typer) -> None:
             require_connected=require_connected, tone=tone, sun_csv=sun, matches_dir=matches_dir,
             overwrite=overwrite,
             registration=replace(RegistrationConfig(), model=model, working_size=working_size,
-                                 min_inliers=min_inliers),
+                                 min_inliers=min_inliers, refine_passes=refine_passes),
             compose=replace(ComposeConfig(), blend=blend, tile=tile),
         )
         report = build_mosaic(frames, output, config)

@@ -68,7 +68,8 @@ def register(app: typer.Typer) -> None:
                                   "operating-point table, comma-separated in [0, 1) ('' = none)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report."),
     ) -> None:
-        """RA-1 / RA-5 / match count / time per (azimuth, elevation) difference cell, per matcher."""
+        """RA-1 / RA-5 / match count / time / pairs registered within 1 and 5 px per (azimuth, elevation)
+        difference cell, per matcher."""
         from training.evaluate import EvalConfig, evaluate
 
         evaluate(data, matcher, output, EvalConfig(max_pairs=max_pairs, max_size=max_size, az_bin_deg=az_bin,

@@ -51,6 +51,8 @@ def register(app: typer.Typer) -> None:
         fine_start: int = typer.Option(0, "--fine-start", help="Step from which the fine loss counts."),
         fine_ce_weight: float = typer.Option(0.0, "--fine-ce-weight", help="Weight of the fine heat-map "
                                              "cross-entropy against the target's bilinear weights (0 = off)."),
+        max_fine_matches: int = typer.Option(512, "--max-fine-matches", help="Ground-truth matches per batch "
+                                             "sent to the fine stage (drawn at random when there are more)."),
         curriculum_steps: int = typer.Option(0, "--curriculum-steps", help="Widen the sun azimuth difference "
                                              "of pairs from 30 to 180 deg over this many steps (0 = off)."),
         hard_fraction: float = typer.Option(0.0, "--hard-fraction", help="Share of pairs drawn with sun "
@@ -69,7 +71,7 @@ def register(app: typer.Typer) -> None:
                               resume=resume, seed=seed, crop=crop, threads=threads, warmup=warmup,
                               val_every=val_every, ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes,
                               max_minutes=max_minutes, time_budget_min=time_budget, fine_start=fine_start,
-                              fine_ce_weight=fine_ce_weight,
+                              fine_ce_weight=fine_ce_weight, max_fine_matches=max_fine_matches,
                               curriculum_steps=curriculum_steps, hard_fraction=hard_fraction,
                               train_seeds=_parse_seeds(train_seeds), val_seed=val_seed, dem_size=dem_size,
                               val_pairs=val_pairs, val_crop=val_crop)

@@ -168,7 +168,10 @@ class RegistrationConfig:
     is matched in pieces of about ``working_size`` along its length; a failed coarse match is
     retried at double resolution until it succeeds or the working images would exceed
     ``max_work_pixels``. ``refine_windows``/``refine_size``: local full-resolution windows used to
-    refine the coarse transform. ``min_inliers`` and ``max_rms`` reject weak pairs.
+    refine the coarse transform; ``refine_passes``: rounds of full-resolution matching (the first
+    is the refinement by the coarse fit, or the coarse match itself when the overlap was matched at
+    full resolution), each later round with frame j warped by the latest fit. ``min_inliers`` and
+    ``max_rms`` reject weak pairs.
     """
 
     model: str = "homography"
@@ -176,6 +179,7 @@ class RegistrationConfig:
     threshold: float = 1.0
     refine_windows: int = 8
     refine_size: int = 384
+    refine_passes: int = 2
     min_inliers: int = 25
     max_rms: float = 1.0
     max_points: int = 400
@@ -212,7 +216,8 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
     """Register two frames over their overlap ``window`` (a :class:`nacmosaic.overlap.Footprint`).
 
     Matches the overlap at a working resolution, fits ``config.model`` with MAGSAC++, refines in
-    full-resolution local windows (frame j pre-warped by the coarse fit), fits again, and
+    full-resolution local windows (frame j pre-warped by the coarse fit), fits again, repeats the
+    refinement with the latest fit until ``config.refine_passes`` rounds are done, and
     rejects the pair if it has too few inliers, a large residual or an implausible shift.
     """
     col0, row0 = max(int(math.floor(window.x0)), 0), max(int(math.floor(window.y0)), 0)
@@ -248,6 +253,17 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
     if hf is None:
         return PairResult(i, j, False, "no consistent transform at full resolution", matches=n_coarse,
                           means=means, decimation=dec, window=box)
+    # The fine stage pulls each match toward its coarse cell by a share of the residual offset, so
+    # one refinement leaves a bias that grows with the residual the coarse fit left; matching again
+    # with frame j warped by the refined fit starts nearer zero offset (measured on the samples).
+    for _ in range(config.refine_passes - 1):
+        gi, gj = _refine(frame_i, frame_j, grid, hf, fi[inl_f], matcher, config, box)
+        if len(gi) < config.min_inliers:
+            break
+        h2, inl2 = estimate(gi, gj, config.model, threshold=config.threshold)
+        if h2 is None:
+            break
+        hf, inl_f, fi, fj = h2, inl2, gi, gj
     pi, pj = fi[inl_f], fj[inl_f]
     res = residuals(hf, pi, pj)
     rms = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")

@@ -442,7 +442,8 @@ def test_bad_options_are_one_line_errors(scene, tmp_path):
     out = tmp_path / "m.tif"
     for opt, needle in ((["--model", "spline"], "--model"), (["--blend", "median"], "--blend"),
                         (["--tone", "hdr"], "--tone"), (["--crs", "NOT:A_CRS"], "--crs"),
-                        (["--matcher", "nope"], "nope"), (["--anchor", "zzz.tif"], "--anchor")):
+                        (["--matcher", "nope"], "nope"), (["--anchor", "zzz.tif"], "--anchor"),
+                        (["--refine-passes", "0"], "--refine-passes")):
         result = _invoke(["build", *_three(scene), "-o", out, *opt])
         _one_line_error(result, needle)
         _nothing_written(out)
@@ -521,8 +522,9 @@ def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path)
 def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
     """The README's main job: all six committed samples (suns 0-180 deg apart) register with the
     bundled learned matcher, and every frame lands within 0.5 px RMS of its true position.
-    Measured with the shipped weights: 0.18-0.32 px per frame (the first weights reached only
-    0.34-0.60). SIFT leaves the bottom row unregistered."""
+    Measured with the shipped weights: 0.11-0.27 px per frame with the default two refinement
+    rounds, 0.15-0.32 with one (the first weights reached only 0.34-0.60). SIFT leaves the bottom
+    row unregistered."""
     from nacmosaic.errors import NacMosaicError
     from nacmosaic.match.base import get_matcher
 

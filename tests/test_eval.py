@@ -125,6 +125,36 @@ def test_lit_shared_cells_counts_cells_lit_in_both_images():
     assert lit_shared_cells(_ortho_sample(~lit, lit, (0, 0))) == 0
 
 
+def test_registration_error_compares_the_fitted_homography_with_the_truth():
+    from training.evaluate import registration_error
+
+    sample = _ortho_sample(np.zeros((H, W), bool), np.zeros((H, W), bool), (5, -3))
+    xs, ys = np.meshgrid(np.linspace(4, W - 5, 8), np.linspace(4, H - 5, 6))
+    p0 = np.stack([xs.ravel(), ys.ravel()], 1)
+    truth = p0 + [5.0, -3.0]
+    assert registration_error(sample, Matches(p0, truth, np.ones(len(p0)))) < 1e-6
+    # a constant 0.7 px bias moves the homography, hence every grid point, by 0.7 px
+    assert registration_error(sample, Matches(p0, truth + [0.7, 0.0], np.ones(len(p0)))) == pytest.approx(0.7, abs=1e-3)
+    # a quarter of the matches wrong by 20 px: the robust fit ignores them
+    bad = truth.copy()
+    bad[::4] += 20.0
+    assert registration_error(sample, Matches(p0, bad, np.ones(len(p0)))) < 1e-3
+    assert registration_error(sample, Matches(p0[:3], truth[:3], np.ones(3))) == np.inf
+    assert registration_error(sample, Matches.empty()) == np.inf
+
+
+def test_registered_share_counts_failed_fits_and_skips_unmeasured_pairs():
+    from training.evaluate import PairResult
+
+    def pair(index, error, kind_set="ortho"):
+        return PairResult(kind_set, "m", index, 180.0, 0.0, 10, 5, 8, 0.5, 0.1, 40, error)
+
+    (cell,) = aggregate([pair(0, 0.4), pair(1, 2.0), pair(2, np.inf), pair(3, 0.9)], 15, 1)
+    assert cell["reg1"] == pytest.approx(50.0) and cell["reg5"] == pytest.approx(75.0)
+    (persp,) = aggregate([pair(0, np.nan, "persp"), pair(1, np.nan, "persp")], 15, 1)
+    assert np.isnan(persp["reg1"]) and np.isnan(persp["reg5"])
+
+
 def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
     report = evaluate([tiny_dataset], ["fixed-error"], tmp_path / "report", EvalConfig(az_bin_deg=15, el_bin_deg=1))
     cells = {(c["az_diff_deg"], c["el_diff_deg"]): c for c in report["cells"]}
@@ -155,6 +185,9 @@ def test_ra_values_match_hand_computed(tiny_dataset, tmp_path):
     assert (out / "lit_unseen.png").stat().st_size > 1000
     assert json.loads((out / "summary.json").read_text())["matchers"] == ["fixed-error"]
     assert "| unseen | fixed-error | 3 |" in (out / "summary.md").read_text()
+    with open(out / "pairs.csv") as fh:
+        assert "registration_error" in next(csv.DictReader(fh))
+    assert {"reg1", "reg5"} <= set(report["cells"][0]) and "mean_reg1_az90" in head
     with pytest.raises(OutputError, match="not empty"):
         evaluate([tiny_dataset], ["fixed-error"], out)
 

@@ -107,6 +107,28 @@ def test_register_pair_recovers_a_known_shift(tmp_path):
     assert r.rms < 0.5 and r.inliers >= 25
 
 
+def test_refine_passes_remove_the_learned_matchers_pull_toward_its_cells(tmp_path):
+    """LoFTR's fine stage pulls matches toward their 8 px coarse cell by a share of the offset, so
+    a pair matched once at full resolution lands 0.3-0.8 px off (measured with the shipped
+    weights); a second round on the pre-warped frame starts near zero offset and lands within
+    0.1 px."""
+    from nacmosaic.errors import NacMosaicError
+
+    try:
+        matcher = get_matcher("loftr")
+    except NacMosaicError as err:
+        pytest.skip(f"learned matcher not installed: {err}")
+    big = _texture((420, 520), seed=3)
+    a = _crop_tif(tmp_path / "a.tif", big, 0, 0, 300, 400)
+    b = _crop_tif(tmp_path / "b.tif", big, 200, 10, 300, 400, error_px=(2.7, 3.6))
+    g = mosaic_grid([a, b], margin_m=20)
+    (pair,) = overlap_pairs([footprint(a, g), footprint(b, g)], margin_px=20)
+    r = register_pair(a, b, g, pair.window, matcher, RegistrationConfig(model="translation"))
+    assert r.accepted, r.reason
+    assert r.decimation == 1.0  # matched at full resolution: round 2 is the only pre-warped one
+    assert np.abs(r.h[:2, 2] - (2.7, 3.6)).max() < 0.15
+
+
 def test_register_pair_rejects_unrelated_images(tmp_path):
     a = _crop_tif(tmp_path / "a.tif", _texture((200, 200), seed=4), 0, 0, 200, 200)
     b = _crop_tif(tmp_path / "b.tif", _texture((260, 300), seed=5), 100, 0, 200, 200)

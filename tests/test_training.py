@@ -270,3 +270,11 @@ def test_hard_fraction_draws_pairs_at_least_90_deg_apart(pool):
     assert 0.0 < share_hard(0.5, 0) < 1.0
     with pytest.raises(InputError, match="--hard-fraction 1.5"):
         TrainConfig(out="x", hard_fraction=1.5).validate()
+
+
+def test_max_fine_matches_must_be_positive():
+    from training.losses import LossConfig
+
+    TrainConfig(out="x", loss=LossConfig(max_fine_matches=2048)).validate()
+    with pytest.raises(InputError, match="--max-fine-matches 0"):
+        TrainConfig(out="x", loss=LossConfig(max_fine_matches=0)).validate()

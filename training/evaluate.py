@@ -15,6 +15,14 @@ are multiples of the bin width). Per cell and matcher:
   ground-truth image is inside image1 and sunlit there (raw shadow masks): how much lit ground
   the pair shares, in units of LoFTR's coarse grid. Where it is small the pair is nearly all
   shadow in one image (a 0 deg sun): a matcher can only be right there by context, never by texture.
+- ``reg1``, ``reg5``: percent of the cell's pairs *registered* within 1 px / 5 px: a homography
+  fitted to the pair's matches as ``nacmosaic build`` fits one (MAGSAC++, 1 px inlier threshold)
+  is compared with the ground truth on a grid of image0 points (:func:`registration_error`); a
+  pair with too few matches or no consensus counts as not registered. RA-k says how many matches
+  are right; this says whether they are enough to place the frame, which is what a mosaic
+  needs. Ortho sets only (NaN for perspective pairs): a map-projected frame pair differs by a
+  homography, a perspective pair over relief does not, and which plane MAGSAC++ picks there says
+  nothing about the matcher.
 
 The report folder holds ``cells.csv`` (one row per set, matcher and cell), ``pairs.csv`` (one row
 per pair and matcher), ``summary.json`` (headline numbers and notes on skipped matchers),
@@ -54,7 +62,8 @@ from nacmosaic.progress import track
 log = logging.getLogger(__name__)
 
 METRICS = (("ra1", "RA-1 (%)"), ("ra5", "RA-5 (%)"), ("matches_per_pair", "matches / pair"),
-           ("seconds_per_pair", "s / pair"), ("lit_cells_per_pair", "lit shared cells / pair"))
+           ("seconds_per_pair", "s / pair"), ("lit_cells_per_pair", "lit shared cells / pair"),
+           ("reg1", "pairs registered < 1 px (%)"))
 
 #: grid step (px) of :func:`lit_shared_cells`: LoFTR's coarse stride
 LIT_CELL_PX = 8
@@ -195,6 +204,41 @@ def reprojection_errors(sample, matches: Matches) -> np.ndarray:
     return err
 
 
+#: image0 points per side of the grid :func:`registration_error` compares the two homographies on
+REGISTRATION_GRID = 9
+
+
+def registration_error(sample, matches: Matches, threshold_px: float = 1.0) -> float:
+    """RMS distance (px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side, pixel
+    centres from 0 to W - 1 and H - 1) between the homography a robust fit (MAGSAC++ with inlier
+    threshold ``threshold_px``, as ``nacmosaic build``) finds in ``matches`` and the least-squares
+    homography of the ground truth at the grid points that have one. Against the truth's own best
+    homography, not the truth itself: a perspective pair's relief is no matcher's error. ``inf``
+    when the matches give no homography or fewer than 4 grid points have ground truth."""
+    from nacmosaic.geometry import apply, estimate, fit
+
+    if len(matches) < 4:
+        return float("inf")
+    h_est, _ = estimate(matches.points0, matches.points1, "homography", threshold=threshold_px)
+    if h_est is None:
+        return float("inf")
+    rows, cols = np.asarray(sample.image0).shape[:2]
+    xs, ys = np.meshgrid(np.linspace(0, cols - 1, REGISTRATION_GRID), np.linspace(0, rows - 1, REGISTRATION_GRID))
+    grid = np.stack([xs.ravel(), ys.ravel()], axis=1)
+    xy1, valid = sample.map_points(grid)
+    xy1 = np.asarray(xy1, np.float64)
+    valid = np.asarray(valid, bool) & np.all(np.isfinite(xy1), axis=1)
+    if valid.sum() < 4:
+        return float("inf")
+    try:
+        h_true = fit(grid[valid], xy1[valid], "homography")
+    except ValueError:
+        return float("inf")
+    d = apply(h_est, grid[valid]) - apply(h_true, grid[valid])
+    rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+    return rms if np.isfinite(rms) else float("inf")
+
+
 def lit_shared_cells(sample, cell: int = LIT_CELL_PX) -> int:
     """Number of ``cell`` x ``cell`` px cells of image0 whose centre pixel is sunlit and maps (ground
     truth) inside image1 onto a sunlit pixel (nearest pixel of the raw shadow masks)."""
@@ -234,6 +278,7 @@ class PairResult:
     median_error: float
     seconds: float
     lit_cells: int
+    registration_error: float = float("inf")
 
 
 @dataclass(frozen=True)
@@ -269,7 +314,8 @@ def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, confi
         az, el = float(sample.azimuth_difference_deg), float(sample.elevation_difference_deg)
         out.append(PairResult(set_name, label, int(sample.index), az, el, int(len(m)), int(np.sum(err < t1)),
                               int(np.sum(err < t5)), float(np.median(finite)) if len(finite) else float("nan"),
-                              float(seconds), lit_shared_cells(sample)))
+                              float(seconds), lit_shared_cells(sample),
+                              registration_error(sample, m) if sample.kind == "ortho" else float("nan")))
         if sweep_out is not None:
             conf = np.asarray(m.confidence, np.float64) if len(m) else np.zeros(0)
             for floor in config.sweep:
@@ -291,15 +337,19 @@ def sweep_table(points: Sequence[SweepPoint], az_bin: float, el_bin: float, min_
     rows = []
     for floor, results in sorted(groups.items()):
         for item in headline(aggregate(results, az_bin, el_bin), min_az):
-            item.pop("seconds_per_pair")
+            for key in ("seconds_per_pair", "reg1", "reg5", "mean_reg1_az90"):  # no refit per floor
+                item.pop(key, None)
             rows.append({"set": item.pop("set"), "matcher": item.pop("matcher"), "min_confidence": floor, **item})
     rows.sort(key=lambda r: (r["set"], r["matcher"], r["min_confidence"]))
     return rows
 
 
-def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float) -> list[dict]:
+def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float,
+              thresholds_px: tuple[float, float] = (1.0, 5.0)) -> list[dict]:
     """Per (set, matcher, azimuth cell, elevation cell): pooled RA-1 / RA-5 (%), mean matches and
-    seconds per pair, pair and match counts."""
+    seconds per pair, pair and match counts, and the percent of pairs registered within each of
+    ``thresholds_px`` (``reg1``, ``reg5``)."""
+    t1, t5 = thresholds_px
     groups: dict[tuple, list[PairResult]] = {}
     for r in results:
         key = (r.set, r.matcher, bin_angle(r.az_diff, az_bin), bin_angle(r.el_diff, el_bin))
@@ -315,8 +365,17 @@ def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float) -> li
             "matches_per_pair": total / len(rs),
             "seconds_per_pair": float(np.mean([r.seconds for r in rs])),
             "lit_cells_per_pair": float(np.mean([r.lit_cells for r in rs])),
+            "reg1": _percent_registered(rs, t1),
+            "reg5": _percent_registered(rs, t5),
         })
     return rows
+
+
+def _percent_registered(results: Sequence[PairResult], threshold_px: float) -> float:
+    # NaN (not measured: perspective pairs) stays NaN; inf (no homography) counts as not registered
+    errors = np.array([r.registration_error for r in results], np.float64)
+    errors = errors[~np.isnan(errors)]
+    return 100.0 * float(np.mean(errors < threshold_px)) if len(errors) else float("nan")
 
 
 #: the issue's per-cell target for azimuth differences >= 90 deg: RA-5 %, matches per pair, RA-1 %
@@ -329,10 +388,18 @@ def meets_target(cell: dict) -> bool:
             and cell["ra1"] >= TARGET_RA1)
 
 
+def _pair_weighted(rows: Sequence[dict], key: str) -> float:
+    """Mean of ``key`` over cells weighted by their pair counts (NaN when no cell has it)."""
+    have = [r for r in rows if not math.isnan(r[key])]
+    pairs = sum(r["pairs"] for r in have)
+    return sum(r[key] * r["pairs"] for r in have) / pairs if pairs else float("nan")
+
+
 def headline(rows: Sequence[dict], min_az: float = 90.0) -> list[dict]:
-    """Per set and matcher: pooled RA-1 / RA-5 and mean matches over all cells, and the worst and
-    mean (unweighted over cells) values of the cells with azimuth difference >= ``min_az``, and how
-    many of those cells meet the target (:func:`meets_target`)."""
+    """Per set and matcher: pooled RA-1 / RA-5, mean matches and the percent of pairs registered
+    (``reg1``, ``reg5``) over all cells, and the worst and mean (unweighted over cells) values of
+    the cells with azimuth difference >= ``min_az``, and how many of those cells meet the target
+    (:func:`meets_target`)."""
     out = []
     keys = sorted({(r["set"], r["matcher"]) for r in rows})
     for set_name, matcher in keys:
@@ -343,13 +410,15 @@ def headline(rows: Sequence[dict], min_az: float = 90.0) -> list[dict]:
                 "ra1": sum(r["ra1"] * r["matches"] for r in rs) / total if total else 0.0,
                 "ra5": sum(r["ra5"] * r["matches"] for r in rs) / total if total else 0.0,
                 "matches_per_pair": total / pairs if pairs else 0.0,
-                "seconds_per_pair": sum(r["seconds_per_pair"] * r["pairs"] for r in rs) / pairs if pairs else 0.0}
+                "seconds_per_pair": sum(r["seconds_per_pair"] * r["pairs"] for r in rs) / pairs if pairs else 0.0,
+                "reg1": _pair_weighted(rs, "reg1"), "reg5": _pair_weighted(rs, "reg5")}
         if hard:
             item.update(min_ra1_az90=min(r["ra1"] for r in hard), min_ra5_az90=min(r["ra5"] for r in hard),
                         min_matches_az90=min(r["matches_per_pair"] for r in hard),
                         mean_ra1_az90=float(np.mean([r["ra1"] for r in hard])),
                         mean_ra5_az90=float(np.mean([r["ra5"] for r in hard])),
                         mean_matches_az90=float(np.mean([r["matches_per_pair"] for r in hard])),
+                        mean_reg1_az90=float(np.mean([r["reg1"] for r in hard])),  # NaN if not measured
                         cells_az90=len(hard), cells_az90_on_target=sum(meets_target(r) for r in hard))
         out.append(item)
     return out
@@ -389,7 +458,7 @@ def _save_figure(fig, path: Path) -> None:
 
 
 def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequence[str] = ()) -> None:
-    """Heat-map figure of one set: a row of panels (RA-1, RA-5, matches, seconds) per matcher, azimuth
+    """Heat-map figure of one set: a row of panels (:data:`METRICS`) per matcher, azimuth
     difference across and elevation difference down, every cell annotated with its value."""
     plt = _pyplot()
 
@@ -399,22 +468,24 @@ def plot_heatmaps(path: Path, rows: Sequence[dict], set_name: str, notes: Sequen
     els = sorted({r["el_diff_deg"] for r in rs})
     if not matchers:
         return
-    fig, axes = plt.subplots(len(matchers), len(METRICS), squeeze=False,
-                             figsize=(3.2 * len(METRICS) + 0.25 * len(azs) * len(METRICS), 0.9 + (1.2 + 0.45 * len(els)) * len(matchers)))
-    scales = {"ra1": (0, 100), "ra5": (0, 100)}
-    for key, _ in METRICS:
+    # a metric measured for no pair of the set (registration on perspective pairs) gets no panel
+    metrics = [(key, title) for key, title in METRICS if any(np.isfinite(r[key]) for r in rs)]
+    fig, axes = plt.subplots(len(matchers), len(metrics), squeeze=False,
+                             figsize=(3.2 * len(metrics) + 0.25 * len(azs) * len(metrics), 0.9 + (1.2 + 0.45 * len(els)) * len(matchers)))
+    scales = {"ra1": (0, 100), "ra5": (0, 100), "reg1": (0, 100)}
+    for key, _ in metrics:
         if key not in scales:
-            vals = [r[key] for r in rs]
+            vals = [r[key] for r in rs if np.isfinite(r[key])]
             scales[key] = (0, max(vals) if vals and max(vals) > 0 else 1)
     cmaps = {"ra1": "viridis", "ra5": "viridis", "matches_per_pair": "magma", "seconds_per_pair": "cividis",
-             "lit_cells_per_pair": "gray"}
+             "lit_cells_per_pair": "gray", "reg1": "viridis"}
     for row, matcher in enumerate(matchers):
-        grid = {key: np.full((len(els), len(azs)), np.nan) for key, _ in METRICS}
+        grid = {key: np.full((len(els), len(azs)), np.nan) for key, _ in metrics}
         for r in rs:
             if r["matcher"] == matcher:
-                for key, _ in METRICS:
+                for key, _ in metrics:
                     grid[key][els.index(r["el_diff_deg"]), azs.index(r["az_diff_deg"])] = r[key]
-        for col, (key, title) in enumerate(METRICS):
+        for col, (key, title) in enumerate(metrics):
             ax = axes[row][col]
             lo, hi = scales[key]
             ax.imshow(grid[key], cmap=cmaps[key], vmin=lo, vmax=hi, aspect="auto")
@@ -525,14 +596,20 @@ def _sweep_markdown(sweep: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _percent_text(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.1f}"
+
+
 def _markdown(head: Sequence[dict], notes: Sequence[str]) -> str:
-    lines = ["| set | matcher | pairs | RA-1 % | RA-5 % | matches/pair | s/pair | az >= 90: mean RA-1 % | "
-             "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| set | matcher | pairs | RA-1 % | RA-5 % | matches/pair | s/pair | registered < 1 px % | "
+             "az >= 90: mean RA-1 % | mean RA-5 % | min RA-5 % | min matches/pair | cells on target | "
+             "mean registered < 1 px % |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for h in head:
+        reg_hard = _percent_text(h.get("mean_reg1_az90", float("nan")))
         lines.append(f"| {h['set']} | {h['matcher']} | {h['pairs']} | {h['ra1']:.1f} | {h['ra5']:.1f} | "
-                     f"{h['matches_per_pair']:.0f} | {h['seconds_per_pair']:.2f} | "
-                     + " | ".join(_hard_columns(h)) + " |")
+                     f"{h['matches_per_pair']:.0f} | {h['seconds_per_pair']:.2f} | {_percent_text(h['reg1'])} | "
+                     + " | ".join(_hard_columns(h)) + f" | {reg_hard} |")
     lines += [f"\n- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 
@@ -584,7 +661,7 @@ def evaluate(data: Sequence[str | os.PathLike], matchers: Sequence[str], out: st
     for set_name, ds in datasets.items():
         for label, matcher in built:
             pairs.extend(evaluate_matcher(ds, set_name, label, matcher, config, points))
-    cells = aggregate(pairs, config.az_bin_deg, config.el_bin_deg)
+    cells = aggregate(pairs, config.az_bin_deg, config.el_bin_deg, config.thresholds_px)
     head = headline(cells)
     sweep = sweep_table(points, config.az_bin_deg, config.el_bin_deg)
     out.mkdir(parents=True, exist_ok=True)

@@ -99,6 +99,8 @@ class TrainConfig:
             raise InputError("--device cuda: no CUDA device is available")
         if not (self.loss.fine_ce_weight >= 0 and math.isfinite(self.loss.fine_ce_weight)):
             raise InputError(f"--fine-ce-weight {self.loss.fine_ce_weight}: must be a non-negative number")
+        if self.loss.max_fine_matches < 1:
+            raise InputError(f"--max-fine-matches {self.loss.max_fine_matches}: must be at least 1")
         if not 0.0 <= self.hard_fraction <= 1.0:
             raise InputError(f"--hard-fraction {self.hard_fraction}: must lie in [0, 1]")
         if self.val_crop % 8:
@@ -435,7 +437,7 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                 device: str = "cpu", resume: bool = False, seed: int = 0, crop: int = 256,
                 threads: int = 2, warmup: int = 200, val_every: int = 250, ckpt_every: int = 500,
                 ckpt_minutes: float = 4.0, max_minutes: float | None = None, time_budget_min: float | None = None,
-                fine_start: int = 0, fine_ce_weight: float = 0.0,
+                fine_start: int = 0, fine_ce_weight: float = 0.0, max_fine_matches: int = 512,
                 curriculum_steps: int = 0, hard_fraction: float = 0.0,
                 train_seeds: tuple[int, ...] = (1, 2, 3, 4), val_seed: int = 1000,
                 dem_size: int = 1024, val_pairs: int = 12, val_crop: int = 320,
@@ -455,5 +457,6 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                       ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes, max_minutes=max_minutes,
                       time_budget_min=time_budget_min, fine_start=fine_start, curriculum_steps=curriculum_steps,
                       hard_fraction=hard_fraction, data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
-                      data_config=dcfg, loss=LossConfig(fine_ce_weight=fine_ce_weight))
+                      data_config=dcfg, loss=LossConfig(fine_ce_weight=fine_ce_weight,
+                                                         max_fine_matches=max_fine_matches))
     return train(cfg)
