@@ -208,15 +208,17 @@ def reprojection_errors(sample, matches: Matches) -> np.ndarray:
 REGISTRATION_GRID = 9
 
 
-def registration_error(sample, matches: Matches, threshold_px: float = 1.0) -> float:
+def registration_error(sample, matches: Matches, threshold_px: float | None = None) -> float:
     """RMS distance (px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side, pixel
     centres from 0 to W - 1 and H - 1) between the homography a robust fit (MAGSAC++ with inlier
-    threshold ``threshold_px``, as ``nacmosaic build``) finds in ``matches`` and the least-squares
+    threshold ``threshold_px``, default ``nacmosaic build``'s) finds in ``matches`` and the least-squares
     homography of the ground truth at the grid points that have one. Against the truth's own best
     homography, not the truth itself: a perspective pair's relief is no matcher's error. ``inf``
     when the matches give no homography or fewer than 4 grid points have ground truth."""
-    from nacmosaic.geometry import apply, estimate, fit
+    from nacmosaic.geometry import RegistrationConfig, apply, estimate, fit
 
+    if threshold_px is None:
+        threshold_px = RegistrationConfig().threshold
     if len(matches) < 4:
         return float("inf")
     h_est, _ = estimate(matches.points0, matches.points1, "homography", threshold=threshold_px)
