@@ -210,13 +210,16 @@ REGISTRATION_GRID = 9
 
 def registration_error(sample, matches: Matches, threshold_px: float | None = None) -> float:
     """RMS distance (px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side, pixel
-    centres from 0 to W - 1 and H - 1) between the homography a robust fit (MAGSAC++ with inlier
-    threshold ``threshold_px``, default ``nacmosaic build``'s) finds in ``matches`` and the least-squares
-    homography of the ground truth at the grid points that have one. Against the truth's own best
-    homography, not the truth itself: a perspective pair's relief is no matcher's error. ``inf``
-    when the matches give no homography or fewer than 4 grid points have ground truth."""
-    from nacmosaic.geometry import RegistrationConfig, apply, estimate, fit
+    centres from 0 to W - 1 and H - 1, those with ground truth) between their ground-truth image
+    and their image under the homography a robust fit (MAGSAC++ with inlier threshold
+    ``threshold_px``, default ``nacmosaic build``'s) finds in ``matches``. ``inf`` when the matches
+    give no homography or fewer than 4 grid points have ground truth; NaN for a perspective pair,
+    whose relief no homography describes (which plane MAGSAC++ picks there says nothing about the
+    matcher)."""
+    from nacmosaic.geometry import RegistrationConfig, apply, estimate
 
+    if sample.kind != "ortho":
+        return float("nan")
     if threshold_px is None:
         threshold_px = RegistrationConfig().threshold
     if len(matches) < 4:
@@ -232,11 +235,7 @@ def registration_error(sample, matches: Matches, threshold_px: float | None = No
     valid = np.asarray(valid, bool) & np.all(np.isfinite(xy1), axis=1)
     if valid.sum() < 4:
         return float("inf")
-    try:
-        h_true = fit(grid[valid], xy1[valid], "homography")
-    except ValueError:
-        return float("inf")
-    d = apply(h_est, grid[valid]) - apply(h_true, grid[valid])
+    d = apply(h_est, grid[valid]) - xy1[valid]
     rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
     return rms if np.isfinite(rms) else float("inf")
 
@@ -316,8 +315,7 @@ def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, confi
         az, el = float(sample.azimuth_difference_deg), float(sample.elevation_difference_deg)
         out.append(PairResult(set_name, label, int(sample.index), az, el, int(len(m)), int(np.sum(err < t1)),
                               int(np.sum(err < t5)), float(np.median(finite)) if len(finite) else float("nan"),
-                              float(seconds), lit_shared_cells(sample),
-                              registration_error(sample, m) if sample.kind == "ortho" else float("nan")))
+                              float(seconds), lit_shared_cells(sample), registration_error(sample, m)))
         if sweep_out is not None:
             conf = np.asarray(m.confidence, np.float64) if len(m) else np.zeros(0)
             for floor in config.sweep:
