@@ -522,8 +522,8 @@ def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path)
 def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
     """The README's main job: all six committed samples (suns 0-180 deg apart) register with the
     bundled learned matcher, and every frame lands within 0.5 px RMS of its true position.
-    Measured with the shipped weights: 0.11-0.27 px per frame with the default two refinement
-    rounds, 0.15-0.32 with one (the first weights reached only 0.34-0.60). SIFT leaves the bottom
+    Measured with the shipped weights: 0.11-0.31 px per frame with the default two refinement
+    rounds, 0.15-0.34 with one (the first weights reached only 0.34-0.60). SIFT leaves the bottom
     row unregistered."""
     from nacmosaic.errors import NacMosaicError
     from nacmosaic.match.base import get_matcher

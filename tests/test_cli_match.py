@@ -71,12 +71,19 @@ def test_match_writes_full_resolution_csv(patch_model, upsampled_pair, tmp_path)
     # outputs are never overwritten silently
     result, lines = run("match", a, b, "-o", out, "--model", patch_model)
     assert result.exit_code == 1 and "already exists" in lines[-1] and len(lines) == 1
+    # --all-matches keeps what the coherence filter dropped (by default): a superset
+    raw_csv = tmp_path / "raw.csv"
+    result, _ = run("match", a, b, "-o", raw_csv, "--model", patch_model, "--max-size", 192, "--all-matches")
+    assert result.exit_code == 0, result.output
+    raw = read_matches_csv(raw_csv)
+    assert len(raw) > len(m) and {tuple(p) for p in m.points0} < {tuple(p) for p in raw.points0}
     # two-way fine refinement: same image0 points, the shift still recovered
     two = tmp_path / "m2.csv"
-    result, _ = run("match", a, b, "-o", two, "--model", patch_model, "--max-size", 192, "--two-way-fine")
+    result, _ = run("match", a, b, "-o", two, "--model", patch_model, "--max-size", 192, "--two-way-fine",
+                    "--all-matches")
     assert result.exit_code == 0, result.output
     m2 = read_matches_csv(two)
-    assert np.array_equal(m2.points0, m.points0)
+    assert np.array_equal(m2.points0, raw.points0)
     assert np.mean(np.linalg.norm(m2.points1 - m2.points0 - 2 * np.asarray(SHIFT), axis=1) < 1.0) > 0.9
     result, lines = run("match", a, b, "-o", tmp_path / "s.csv", "--matcher", "sift", "--two-way-fine")
     assert result.exit_code == 1 and "--two-way-fine applies to --matcher loftr" in lines[-1] and len(lines) == 1

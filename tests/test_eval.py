@@ -276,3 +276,68 @@ def test_two_way_spec_refines_the_same_coarse_matches_both_ways(tiny_dataset, tm
     assert len(a) > 3 and np.array_equal(a.points0, b.points0) and not np.allclose(a.points1, b.points1)
     with pytest.raises(InputError, match="applies to LoFTR"):
         make_matcher("sift+2way", cfg)
+
+
+class InterruptedMatcher(FixedErrorMatcher):
+    """FixedErrorMatcher that counts its calls and, with ``fail_at``, raises at that call (an eval
+    killed half-way)."""
+
+    calls = 0
+    fail_at: int | None = None
+
+    def match(self, image0, image1, mask0=None, mask1=None) -> Matches:
+        type(self).calls += 1
+        if type(self).calls == type(self).fail_at:
+            raise KeyboardInterrupt
+        return super().match(image0, image1)
+
+
+def test_resume_reuses_the_pairs_an_interrupted_eval_finished(tiny_dataset, tmp_path):
+    register_matcher("interrupted")(lambda **opts: InterruptedMatcher(tiny_dataset, **opts))
+    fresh = evaluate([tiny_dataset], ["interrupted"], tmp_path / "fresh")
+    out = tmp_path / "report"
+    InterruptedMatcher.calls, InterruptedMatcher.fail_at = 0, 3
+    with pytest.raises(KeyboardInterrupt):
+        evaluate([tiny_dataset], ["interrupted"], out)
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and not (out / "cells.csv").exists()
+    with open(out / "results.jsonl", "a") as fh:
+        fh.write(lines[0][:40])  # a line cut short by the kill
+    with pytest.raises(OutputError, match="--resume"):
+        evaluate([tiny_dataset], ["interrupted"], out)
+
+    InterruptedMatcher.calls, InterruptedMatcher.fail_at = 0, None
+    resumed = evaluate([tiny_dataset], ["interrupted"], out, resume=True)
+    assert InterruptedMatcher.calls == 1  # only the pair the interrupted run never finished
+    def untimed(cells):
+        return [{k: v for k, v in c.items() if k != "seconds_per_pair"} for c in cells]
+
+    assert untimed(resumed["cells"]) == untimed(fresh["cells"]) and resumed["sweep"] == fresh["sweep"]
+
+    # a finished report takes a further matcher without re-running the first one ...
+    InterruptedMatcher.calls = 0
+    both = evaluate([tiny_dataset], ["interrupted", "sift"], out, resume=True)
+    assert InterruptedMatcher.calls == 0 and {c["matcher"] for c in both["cells"]} == {"interrupted", "sift"}
+    # ... but other per-pair settings match every pair again
+    evaluate([tiny_dataset], ["interrupted"], out, EvalConfig(sweep=(0.5,)), resume=True)
+    assert InterruptedMatcher.calls == 3
+    with pytest.raises(InputError, match="exclude"):
+        evaluate([tiny_dataset], ["interrupted"], out, resume=True, overwrite=True)
+    old = tmp_path / "old"  # a report folder without results.jsonl
+    old.mkdir()
+    (old / "cells.csv").write_text("set,matcher\n")
+    with pytest.raises(OutputError, match="nothing to resume"):
+        evaluate([tiny_dataset], ["interrupted"], old, resume=True)
+
+
+def test_coherent_suffix_wraps_any_matcher_and_keys_its_own_results():
+    from nacmosaic.match.coherence import CoherentMatcher
+    from training.evaluate import matcher_fingerprint, matcher_label, split_spec
+
+    assert split_spec("loftr+coherent+2way") == ("loftr", True, True) == split_spec("loftr+2way+coherent")
+    assert matcher_label("onnx:models/v7.json+coherent+2way") == "onnx:v7+2way+coherent"
+    matcher, note = make_matcher("sift+coherent")
+    assert isinstance(matcher, CoherentMatcher) and note.endswith("motion-coherence filter")
+    assert matcher_fingerprint("sift+coherent") != matcher_fingerprint("sift")
+    with pytest.raises(InputError, match="applies to LoFTR"):
+        make_matcher("sift+2way+coherent")

@@ -21,6 +21,7 @@ import numpy as np
 from nacmosaic.atomic import atomic_output, check_output_path
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.match.base import Matches, get_matcher
+from nacmosaic.match.coherence import filter_coherent
 
 log = logging.getLogger(__name__)
 
@@ -124,11 +125,14 @@ def _is_loftr(matcher: str) -> bool:
 def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str | os.PathLike,
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
                 band: int | None = None, plot: str | os.PathLike | None = None,
-                overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False) -> Matches:
+                overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False,
+                coherent: bool = True) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
     ``model`` overrides the LoFTR model path; ``two_way_fine`` refines LoFTR matches both ways
-    (:class:`~nacmosaic.match.loftr.LoftrPipeline`). Images larger than ``max_size`` are read decimated."""
+    (:class:`~nacmosaic.match.loftr.LoftrPipeline`); ``coherent`` drops the matches their
+    neighbours do not support (:mod:`nacmosaic.match.coherence`, tolerances in working-image
+    pixels). Images larger than ``max_size`` are read decimated."""
     inputs = [path0, path1]
     out = check_output_path(out_csv, inputs, overwrite)
     plot_out = check_output_path(plot, inputs + [out_csv], overwrite) if plot is not None else None
@@ -149,6 +153,10 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
     result = m.match(a.data, b.data, a.mask, b.mask)
+    if coherent:
+        result = filter_coherent(result)
+        log.info("coherence filter: %d of %d matches dropped", result.info["coherence_dropped"],
+                 len(result) + result.info["coherence_dropped"])
     full = result.scaled(a.scale, b.scale)
     write_matches_csv(out, full)
     log.info("%d matches -> %s", len(full), out)
