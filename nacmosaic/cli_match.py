@@ -43,9 +43,9 @@ def register(app: typer.Typer) -> None:
         threshold: Optional[float] = typer.Option(None, "--threshold", help="LoFTR coarse confidence threshold."),
         two_way_fine: bool = typer.Option(False, "--two-way-fine", help="LoFTR: refine each match both ways and "
                                           "average (lower random error per match, same bias; fine stage runs twice)."),
-        coherent: bool = typer.Option(True, "--coherent/--all-matches", help="Drop the matches whose "
-                                      "displacement most of their 8 nearest neighbours disagree with (default), "
-                                      "or keep every match the matcher returns."),
+        coherent: bool = typer.Option(True, "--coherent/--all-matches", help="Keep only the matches whose "
+                                      "displacement at least 8 of their 16 nearest matches share (default), "
+                                      "or every match the matcher returns."),
         plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a side-by-side match picture (PNG)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
     ) -> None:

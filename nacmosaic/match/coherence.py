@@ -49,14 +49,15 @@ class CoherenceConfig:
 
 def _supported(p0: np.ndarray, displacement: np.ndarray, voters: np.ndarray, config: CoherenceConfig) -> np.ndarray:
     """Mask of the matches with at least ``min_support`` agreeing matches among the
-    ``neighbours`` nearest of ``voters`` (indices into the same arrays), the match itself not
-    counted."""
+    ``neighbours + 1`` nearest of ``voters`` (indices into the same arrays), the match itself not
+    counted when it is one of them (a voter thus has ``neighbours`` others to agree with, a match
+    outside the voters one more)."""
     n = len(p0)
     if len(voters) <= config.min_support:
         return np.zeros(n, bool)
     k = min(config.neighbours + 1, len(voters))
-    # one more neighbour than needed: a voter finds itself first (unless positions repeat, hence
-    # the removal by index rather than by rank)
+    # a voter finds itself among its nearest (first, unless positions repeat: hence the removal by
+    # index rather than by rank)
     distance, nearest = cKDTree(p0[voters]).query(p0, k)
     nearest = voters[nearest]
     gap = np.linalg.norm(displacement[nearest] - displacement[:, None, :], axis=2)
