@@ -21,7 +21,7 @@ import numpy as np
 from nacmosaic.atomic import atomic_output, check_output_path
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.match.base import Matches, get_matcher
-from nacmosaic.match.coherence import filter_coherent
+from nacmosaic.match.coherence import CoherentMatcher
 
 log = logging.getLogger(__name__)
 
@@ -150,11 +150,12 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
             raise InputError(f"--two-way-fine applies to --matcher loftr, not {matcher!r}")
         options["symmetric_fine"] = True
     m = get_matcher(matcher, **options)  # model errors before any reading
+    if coherent:
+        m = CoherentMatcher(m)
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
     result = m.match(a.data, b.data, a.mask, b.mask)
     if coherent:
-        result = filter_coherent(result)
         log.info("coherence filter: %d of %d matches dropped", result.info["coherence_dropped"],
                  len(result) + result.info["coherence_dropped"])
     full = result.scaled(a.scale, b.scale)
