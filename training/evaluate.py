@@ -49,7 +49,6 @@ nothing for it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -386,14 +385,6 @@ def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, confi
     return out
 
 
-def _file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def matcher_fingerprint(spec: str) -> str:
     """What a matcher's results depend on besides the eval settings, for :class:`ResultsJournal`:
     the sha256 of its weights file (the bundled model's manifest, which holds its graphs' sha256;
@@ -406,13 +397,13 @@ def matcher_fingerprint(spec: str) -> str:
         from nacmosaic.match.coherence import CoherenceConfig
 
         return f"{matcher_fingerprint(base)}; coherence {asdict(CoherenceConfig())}"
+    from nacmosaic.models import BUNDLED_MANIFEST, MODELS_DIR, sha256_file
+
     try:
         if base == "loftr":
-            from nacmosaic.models import BUNDLED_MANIFEST, MODELS_DIR
-
-            return _file_sha256(MODELS_DIR / BUNDLED_MANIFEST)
+            return sha256_file(MODELS_DIR / BUNDLED_MANIFEST)
         if base.startswith(("onnx:", "ckpt:")):
-            return _file_sha256(Path(base[5:]))
+            return sha256_file(base[5:])
         if base == "sift":
             import cv2
 
