@@ -56,6 +56,10 @@ def _torch_model(config: str, checkpoint: str | None):
     return build_model(config).eval(), 0.0
 
 
+#: every name --methods accepts
+METHODS = ("sift", "torch-lite", "onnx-lite", "torch-full", "onnx-full", "lightglue", "onnx-model", "onnx-model-2way")
+
+
 def build(method: str, args) -> tuple[object, str]:
     """The matcher for one method name and a note on what it is."""
     if method == "sift":
@@ -144,6 +148,11 @@ def main() -> None:
         print("RESULT " + json.dumps(run_one(args.one, args)), flush=True)
         return
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        parser.error(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+    if any(m.startswith("onnx-model") for m in methods) and not args.onnx:
+        parser.error("onnx-model and onnx-model-2way time the model given with --onnx MODEL.json")
     if args.onnx:
         methods += [m for m in ("onnx-model", "onnx-model-2way") if m not in methods]
     print(f"640 x 480 pair, best of {args.repeat} after a warm-up; cpus={os.cpu_count()} "
