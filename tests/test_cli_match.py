@@ -87,6 +87,17 @@ def test_match_writes_full_resolution_csv(patch_model, upsampled_pair, tmp_path)
     assert np.mean(np.linalg.norm(m2.points1 - m2.points0 - 2 * np.asarray(SHIFT), axis=1) < 1.0) > 0.9
     result, lines = run("match", a, b, "-o", tmp_path / "s.csv", "--matcher", "sift", "--two-way-fine")
     assert result.exit_code == 1 and "--two-way-fine applies to --matcher loftr" in lines[-1] and len(lines) == 1
+    # --max-fine-std keeps a strict subset (the patch model's std: median 0.02, up to 0.65)
+    sharp = tmp_path / "sharp.csv"
+    result, _ = run("match", a, b, "-o", sharp, "--model", patch_model, "--max-size", 192, "--max-fine-std", 0.1,
+                    "--all-matches")
+    assert result.exit_code == 0, result.output
+    kept = {tuple(p) for p in read_matches_csv(sharp).points0}
+    assert 0 < len(kept) < len(raw) and kept < {tuple(p) for p in raw.points0}
+    for bad, why in ((["--model", patch_model, "--max-fine-std", 0], "must be positive"),
+                     (["--matcher", "sift", "--max-fine-std", 0.9], "--max-fine-std applies to --matcher loftr")):
+        result, lines = run("match", a, b, "-o", tmp_path / "bad.csv", *bad)
+        assert result.exit_code == 1 and why in lines[-1] and len(lines) == 1
 
 
 def test_match_sift_on_png(tmp_path):

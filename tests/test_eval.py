@@ -278,6 +278,40 @@ def test_two_way_spec_refines_the_same_coarse_matches_both_ways(tiny_dataset, tm
         make_matcher("sift+2way", cfg)
 
 
+def test_sharp_spec_drops_the_matches_with_a_flat_fine_heat_map(tiny_dataset, tmp_path):
+    import torch
+
+    from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, prepare_pair
+    from training.checkpoint import save_checkpoint
+    from training.evaluate import matcher_fingerprint
+    from training.model import build_model
+    from synth.dataset import load_dataset
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, build_model("tiny").eval())
+    plain, _ = make_matcher(f"ckpt:{ckpt}+2way")
+    sharp, note = make_matcher(f"ckpt:{ckpt}+sharp+2way")
+    assert plain.max_fine_std is None and sharp.max_fine_std == DEFAULT_MAX_FINE_STD and sharp.symmetric_fine
+    assert f"fine std <= {DEFAULT_MAX_FINE_STD}" in note
+    sample = load_dataset(tiny_dataset)[0]
+    plain.threshold = sharp.threshold = 0.0
+    # a limit at the median std of the coarse matches keeps about half of them
+    a = plain.match(sample.image0, sample.image1)
+    pair = prepare_pair(sample.image0, sample.image1)
+    coarse, state = plain._run_coarse(pair.tensor0, pair.tensor1)
+    _, std = plain.fine_refine(state, *plain.coarse_matches(pair, coarse)[:2])
+    sharp.max_fine_std = float(np.median(std))
+    b = sharp.match(sample.image0, sample.image1)
+    assert 0 < len(b) < len(a) and b.info["fine_std_dropped"] == len(a) - len(b)
+    assert {tuple(p) for p in b.points0} <= {tuple(p) for p in a.points0}
+    # the results journal keys each suffix's settings
+    prints = {matcher_fingerprint(f"ckpt:{ckpt}{s}") for s in ("", "+2way", "+sharp", "+2way+sharp")}
+    assert len(prints) == 4
+    with pytest.raises(InputError, match=r"\+sharp applies to LoFTR"):
+        make_matcher("sift+sharp+coherent")
+
+
 class InterruptedMatcher(FixedErrorMatcher):
     """FixedErrorMatcher that counts its calls and, with ``fail_at``, raises at that call (an eval
     killed half-way)."""
@@ -334,8 +368,10 @@ def test_coherent_suffix_wraps_any_matcher_and_keys_its_own_results():
     from nacmosaic.match.coherence import CoherentMatcher
     from training.evaluate import matcher_fingerprint, matcher_label, split_spec
 
-    assert split_spec("loftr+coherent+2way") == ("loftr", True, True) == split_spec("loftr+2way+coherent")
+    both = frozenset({"+2way", "+coherent"})
+    assert split_spec("loftr+coherent+2way") == ("loftr", both) == split_spec("loftr+2way+coherent")
     assert matcher_label("onnx:models/v7.json+coherent+2way") == "onnx:v7+2way+coherent"
+    assert matcher_label("loftr+coherent+sharp+2way") == "loftr+2way+sharp+coherent"
     matcher, note = make_matcher("sift+coherent")
     assert isinstance(matcher, CoherentMatcher) and note.endswith("motion-coherence filter")
     assert matcher_fingerprint("sift+coherent") != matcher_fingerprint("sift")

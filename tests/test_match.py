@@ -332,8 +332,9 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     again = torch_matcher.match(im0, im1)
     assert abs(len(again) - len(got)) <= 2
 
-    # 4. two-way refinement (symmetric_fine): the offset is (e01 - e10) / 2, e10 the torch fine stage
-    # with the images' roles exchanged, and image1's point sits 4 px * offset from its cell
+    # 4. two-way refinement (symmetric_fine): the offset is the inverse-variance mean of e01 and
+    # -e10, e10 the torch fine stage with the images' roles exchanged, and image1's point sits
+    # 4 px * offset from its cell
     both = LoftrOnnxMatcher(info["sidecar"], threshold=0.0, symmetric_fine=True)
     coarse, state = both._run_coarse(pair.tensor0, pair.tensor1)
     ii, jj, _ = both.coarse_matches(pair, coarse)
@@ -341,12 +342,27 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     with torch.no_grad():
         _, _, f0, f1 = model.forward_coarse_features(t0, t1)
         zeros = torch.zeros(len(ii), dtype=torch.int64)
-        e01 = model.forward_fine(f0, f1, zeros, torch.from_numpy(ii), torch.from_numpy(jj))[:, :2].numpy()
-        e10 = model.forward_fine(f1, f0, zeros, torch.from_numpy(jj), torch.from_numpy(ii))[:, :2].numpy()
-    assert len(ii) > 5 and np.abs(e10).max() > 0.05
-    assert np.allclose(offsets, (e01 - e10) / 2, atol=1e-4)
+        r01 = model.forward_fine(f0, f1, zeros, torch.from_numpy(ii), torch.from_numpy(jj)).numpy()
+        r10 = model.forward_fine(f1, f0, zeros, torch.from_numpy(jj), torch.from_numpy(ii)).numpy()
+    e01, e10 = r01[:, :2], r10[:, :2]
+    w01, w10 = 1 / r01[:, 2:] ** 2, 1 / r10[:, 2:] ** 2
+    assert len(ii) > 5 and np.abs(e10).max() > 0.05 and np.abs(w01 - w10).max() > 0.01
+    assert np.allclose(offsets, (w01 * e01 - w10 * e10) / (w01 + w10), atol=1e-4)
+    assert not np.allclose(offsets, (e01 - e10) / 2, atol=1e-4)
     two_way = both.match(im0, im1)
     expected = {(8 * (i % 16), 8 * (i // 16)): (8 * (j % 16), 8 * (j // 16)) + 4.0 * o
                 for i, j, o in zip(ii, jj, offsets)}
     assert len(two_way) >= len(ii) - 2
     assert all(np.allclose(q, expected[tuple(p)], atol=1e-3) for p, q in zip(two_way.points0, two_way.points1))
+
+    # 5. max_fine_std drops exactly the matches whose larger std of the two ways exceeds it
+    _, std = both.fine_refine(state, ii, jj)
+    assert np.allclose(std, np.maximum(r01[:, 2], r10[:, 2]), atol=1e-4)
+    limit = float(np.median(std))
+    both.max_fine_std = limit
+    sharp = both.match(im0, im1)
+    kept = {tuple(p) for p in sharp.points0}
+    std_at = {(8 * (i % 16), 8 * (i // 16)): v for i, v in zip(ii, std)}
+    wanted = {tuple(p) for p in two_way.points0 if std_at[tuple(p)] <= limit}
+    assert kept == wanted and 0 < len(kept) < len(two_way)
+    assert sharp.info["fine_std_dropped"] == len(two_way) - len(sharp)

@@ -114,7 +114,7 @@ class TorchLoftrMatcher(LoftrPipeline):
 
     def __init__(self, model, max_size: int = 1024, threshold: float | None = None,
                  border_rm: int | None = None, device: str = "cpu", name: str = "torch",
-                 symmetric_fine: bool = False) -> None:
+                 symmetric_fine: bool = False, max_fine_std: float | None = None) -> None:
         from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW
 
         match_cfg = model.config["match"]
@@ -122,7 +122,8 @@ class TorchLoftrMatcher(LoftrPipeline):
         # official LoFTR weights put pixel centres at +0.5 (offset -0.5); ours at 0
         self.coarse_offset = float(getattr(model, "coarse_offset", 0.0))
         super().__init__(max_size, match_cfg["thr"] if threshold is None else threshold,
-                         match_cfg["border_rm"] if border_rm is None else border_rm, symmetric_fine)
+                         match_cfg["border_rm"] if border_rm is None else border_rm, symmetric_fine,
+                         max_fine_std)
         self.device = torch.device(device)
         self.model = model.eval().to(self.device)
         self.name = name
@@ -158,54 +159,68 @@ class TorchLoftrMatcher(LoftrPipeline):
 
 #: suffix of a LoFTR matcher spec that turns on two-way fine refinement (``loftr+2way``)
 TWO_WAY_SUFFIX = "+2way"
+#: suffix of a LoFTR matcher spec that drops the matches whose fine std exceeds
+#: :data:`~nacmosaic.match.loftr.DEFAULT_MAX_FINE_STD` (``loftr+2way+sharp``)
+SHARP_SUFFIX = "+sharp"
 #: suffix of any matcher spec that passes its matches through the motion-coherence filter
-#: (:mod:`nacmosaic.match.coherence`; ``loftr+coherent``, ``loftr+2way+coherent``)
+#: (:mod:`nacmosaic.match.coherence`; ``loftr+coherent``, ``loftr+2way+sharp+coherent``)
 COHERENT_SUFFIX = "+coherent"
+#: the suffixes in canonical order (the order their steps run in)
+SUFFIXES = (TWO_WAY_SUFFIX, SHARP_SUFFIX, COHERENT_SUFFIX)
+#: the suffixes that only LoFTR matchers take
+LOFTR_SUFFIXES = (TWO_WAY_SUFFIX, SHARP_SUFFIX)
 
 
-def split_spec(spec: str) -> tuple[str, bool, bool]:
-    """``(base spec, two-way?, coherent?)``: ``loftr+2way+coherent`` -> ``("loftr", True, True)``;
-    the suffixes may come in either order."""
-    two_way = coherent = False
-    while spec.endswith((TWO_WAY_SUFFIX, COHERENT_SUFFIX)):
-        if spec.endswith(TWO_WAY_SUFFIX):
-            spec, two_way = spec[: -len(TWO_WAY_SUFFIX)], True
-        else:
-            spec, coherent = spec[: -len(COHERENT_SUFFIX)], True
-    return spec, two_way, coherent
+def split_spec(spec: str) -> tuple[str, frozenset[str]]:
+    """``(base spec, suffixes)``: ``loftr+2way+coherent`` -> ``("loftr", {"+2way", "+coherent"})``;
+    the suffixes may come in any order."""
+    found: set[str] = set()
+    while spec.endswith(SUFFIXES):
+        suffix = next(x for x in SUFFIXES if spec.endswith(x))
+        found.add(suffix)
+        spec = spec[: -len(suffix)]
+    return spec, frozenset(found)
 
 
 def matcher_label(spec: str) -> str:
     """Report label of a spec: the spec with ``onnx:`` / ``ckpt:`` paths cut to the file stem and
-    the suffixes in canonical order (``+2way`` before ``+coherent``)."""
-    base, two_way, coherent = split_spec(spec)
+    the suffixes in canonical order (``+2way``, ``+sharp``, ``+coherent``)."""
+    base, suffixes = split_spec(spec)
     label = base if not base.startswith(("onnx:", "ckpt:")) else f"{base[:4]}:{Path(base[5:]).stem}"
-    return label + (TWO_WAY_SUFFIX if two_way else "") + (COHERENT_SUFFIX if coherent else "")
+    return label + "".join(x for x in SUFFIXES if x in suffixes)
 
 
 def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher | None, str]:
     """Build the matcher named by ``spec``: ``loftr`` (bundled ONNX), ``sift``, ``lightglue``,
-    ``onnx:PATH`` or ``ckpt:PATH``; a LoFTR spec with ``+2way`` refines its matches both ways
+    ``onnx:PATH`` or ``ckpt:PATH``; a LoFTR spec with ``+2way`` refines its matches both ways, with
+    ``+sharp`` drops those with a flat fine heat map
     (:class:`~nacmosaic.match.loftr.LoftrPipeline`), any spec with ``+coherent`` drops the matches
     its neighbours do not support (:class:`~nacmosaic.match.coherence.CoherentMatcher`). Returns
     ``(matcher, note)``; an optional baseline that is not installed (``lightglue``, or ``loftr``
     without a bundled model) gives ``(None, why)``."""
-    base, two_way, coherent = split_spec(spec)
-    if coherent:
+    base, suffixes = split_spec(spec)
+    if COHERENT_SUFFIX in suffixes:
         from nacmosaic.match.coherence import CoherentMatcher
 
-        matcher, note = make_matcher(base + (TWO_WAY_SUFFIX if two_way else ""), config)
+        matcher, note = make_matcher(base + "".join(x for x in LOFTR_SUFFIXES if x in suffixes), config)
         if matcher is None:
             return None, note
         return CoherentMatcher(matcher), f"{note}, motion-coherence filter"
-    if two_way:
+    if suffixes:
         if not (base == "loftr" or base.startswith(("onnx:", "ckpt:"))):
-            raise InputError(f"--matcher {spec}: {TWO_WAY_SUFFIX} applies to LoFTR matchers "
-                             "(loftr, onnx:PATH, ckpt:PATH)")
+            raise InputError(f"--matcher {spec}: {' and '.join(x for x in SUFFIXES if x in suffixes)} "
+                             "applies to LoFTR matchers (loftr, onnx:PATH, ckpt:PATH)")
         matcher, note = make_matcher(base, config)
-        if matcher is not None:
+        if matcher is None:
+            return None, note
+        if TWO_WAY_SUFFIX in suffixes:
             matcher.symmetric_fine = True
             note = f"{note}, two-way fine refinement"
+        if SHARP_SUFFIX in suffixes:
+            from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD
+
+            matcher.max_fine_std = DEFAULT_MAX_FINE_STD
+            note = f"{note}, fine std <= {DEFAULT_MAX_FINE_STD}"
         return matcher, note
     if spec == "lightglue":
         from training.baselines import INSTALL_HINT, DiskLightGlueMatcher, lightglue_available
@@ -385,18 +400,32 @@ def evaluate_matcher(dataset, set_name: str, label: str, matcher: Matcher, confi
     return out
 
 
+#: how two-way refinement combines its two estimates; in the fingerprint so that results of an
+#: earlier combination (the plain mean) are not reused
+TWO_WAY_COMBINATION = "inverse-variance mean"
+
+
 def matcher_fingerprint(spec: str) -> str:
     """What a matcher's results depend on besides the eval settings, for :class:`ResultsJournal`:
     the sha256 of its weights file (the bundled model's manifest, which holds its graphs' sha256;
     the ``onnx:`` / ``ckpt:`` file) or its library versions (``sift``, ``lightglue``), and the
-    coherence filter's settings for a ``+coherent`` spec."""
+    settings of each suffix's step (two-way combination, std limit, coherence filter)."""
     from importlib.metadata import PackageNotFoundError, version
 
-    base, _, coherent = split_spec(spec)
-    if coherent:
-        from nacmosaic.match.coherence import CoherenceConfig
+    base, suffixes = split_spec(spec)
+    if suffixes:
+        parts = [matcher_fingerprint(base)]
+        if TWO_WAY_SUFFIX in suffixes:
+            parts.append(f"two-way fine {TWO_WAY_COMBINATION}")
+        if SHARP_SUFFIX in suffixes:
+            from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD
 
-        return f"{matcher_fingerprint(base)}; coherence {asdict(CoherenceConfig())}"
+            parts.append(f"max fine std {DEFAULT_MAX_FINE_STD}")
+        if COHERENT_SUFFIX in suffixes:
+            from nacmosaic.match.coherence import CoherenceConfig
+
+            parts.append(f"coherence {asdict(CoherenceConfig())}")
+        return "; ".join(parts)
     from nacmosaic.models import BUNDLED_MANIFEST, MODELS_DIR, sha256_file
 
     try:

@@ -126,11 +126,12 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
                 band: int | None = None, plot: str | os.PathLike | None = None,
                 overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False,
-                coherent: bool = True) -> Matches:
+                max_fine_std: float | None = None, coherent: bool = True) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
     ``model`` overrides the LoFTR model path; ``two_way_fine`` refines LoFTR matches both ways
-    (:class:`~nacmosaic.match.loftr.LoftrPipeline`); ``coherent`` drops the matches their
+    and ``max_fine_std`` drops those whose fine std exceeds it (half-window units;
+    :class:`~nacmosaic.match.loftr.LoftrPipeline`); ``coherent`` drops the matches their
     neighbours do not support (:mod:`nacmosaic.match.coherence`, tolerances in working-image
     pixels). Images larger than ``max_size`` are read decimated."""
     inputs = [path0, path1]
@@ -149,12 +150,18 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
         if not _is_loftr(matcher):
             raise InputError(f"--two-way-fine applies to --matcher loftr, not {matcher!r}")
         options["symmetric_fine"] = True
+    if max_fine_std is not None:
+        if not _is_loftr(matcher):
+            raise InputError(f"--max-fine-std applies to --matcher loftr, not {matcher!r}")
+        options["max_fine_std"] = max_fine_std
     m = get_matcher(matcher, **options)  # model errors before any reading
     if coherent:
         m = CoherentMatcher(m)
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
     result = m.match(a.data, b.data, a.mask, b.mask)
+    if max_fine_std is not None:
+        log.info("fine std above %g: %d matches dropped", max_fine_std, result.info.get("fine_std_dropped", 0))
     if coherent:
         log.info("coherence filter: %d of %d matches dropped", result.info["coherence_dropped"],
                  len(result) + result.info["coherence_dropped"])

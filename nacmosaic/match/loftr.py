@@ -28,8 +28,10 @@ Coordinates: coarse cell (c, r) sits at ``coarse_stride * (c, r) + coarse_offset
 working image, (x, y) with (0, 0) the centre of the top-left pixel; the fine offset adds
 ``(dx, dy) * (fine_window // 2) * fine_stride`` pixels to the image1 point. With
 ``symmetric_fine`` the fine graph runs both ways (image1's cell placed in image0's window too) and
-the two displacements are averaged (:meth:`LoftrPipeline.fine_offsets`). Points are mapped back to
-the full-resolution input with :meth:`Matches.scaled`.
+the two displacements are averaged, each weighted by its inverse variance
+(:meth:`LoftrPipeline.fine_refine`). ``max_fine_std`` drops the matches whose fine heat map is
+flatter than that std (half-window units; the larger of the two ways' with ``symmetric_fine``).
+Points are mapped back to the full-resolution input with :meth:`Matches.scaled`.
 """
 
 from __future__ import annotations
@@ -58,6 +60,11 @@ DEFAULT_CHUNK = 1024
 #: chunks processed at once (numpy's elementwise exp runs on one core and releases the GIL); peak
 #: memory of the dual softmax is about 3 * workers * chunk * L1 * 4 bytes
 DEFAULT_WORKERS = max(1, min(2, os.cpu_count() or 1))
+#: the ``max_fine_std`` of ``--max-fine-std`` / eval's ``+sharp`` (half-window units), chosen on the
+#: seen ortho set and both perspective sets: with two-way refinement and the coherence filter it
+#: raised RA-1 beyond 90 deg by 2-4 points for 4-7 % fewer matches; 0.8 gained 1-2 points more but
+#: cost the seen set both of its cells on target (too few matches); 1.0 gained about half as much
+DEFAULT_MAX_FINE_STD = 0.9
 
 
 @dataclass(frozen=True)
@@ -316,16 +323,25 @@ class LoftrPipeline:
     - ``_swap_state(state) -> state`` with the roles of image0 and image1 exchanged.
 
     ``symmetric_fine`` (off by default; ``--two-way-fine``): refine every coarse match both ways
-    and average the two displacements. One way, the fine stage places image0's cell centre ``c0``
+    and average the two displacements, weighting each by the inverse square of its predicted std
+    (measured on the seen ortho and perspective sets: 0.1-0.3 points of RA-1 above the plain mean;
+    the two ways' std are mostly alike, so the weights stay near 1/2). One way, the fine stage places image0's cell centre ``c0``
     in image1's window around ``c1``: displacement ``c1 + h e01 - c0`` (``h`` = half window in pixels, ``e01`` the
     offset). The other way it places ``c1`` in image0's window: displacement ``c1 - (c0 + h e10)``.
-    Their mean gives ``point1 = c1 + h (e01 - e10) / 2`` for ``point0 = c0``. The two estimates come
+    Their mean gives ``point1 = c1 + h (w01 e01 - w10 e10) / (w01 + w10)`` for ``point0 = c0``, with
+    ``w = 1 / std**2`` (``(e01 - e10) / 2`` for equal std). The two estimates come
     from different windows, so their errors partly cancel; both displacements are taken as equal,
     which holds to ``|J - I| * |h e10| / 2`` px where the local Jacobian ``J`` of the image0 -> image1
     mapping departs from the identity (0.1 px for a 3 deg rotation and a 4 px offset). It lowers
     the random part of each match's error, not the illumination-dependent bias (the bias flips
     sign with the images' roles, so the mean keeps it); a mosaic averages thousands of matches per
     pair, so ``build`` gains nothing from it (measured on the samples) and refines one way.
+
+    ``max_fine_std`` (None by default; ``--max-fine-std``): drop every match whose fine std (sum of
+    the x and y std of the fine heat map, half-window units: 1.41 for a flat 5 x 5 window, about
+    0.55 for a typical match; two-way, the larger of the two) exceeds it. A flat heat map means the
+    fine stage could not place the point: above 0.9 lie 10 % of the matches but a third of those
+    off by 5 px or more, and 2-3 % of those within 1 px (:data:`DEFAULT_MAX_FINE_STD`).
     """
 
     name = "loftr"
@@ -336,11 +352,15 @@ class LoftrPipeline:
     fixed_hw: tuple[int, int] | None = None  # set by graphs exported with static input shapes
     chunk = DEFAULT_CHUNK  # similarity rows held at once by the numpy dual softmax
 
-    def __init__(self, max_size: int, threshold: float, border_rm: int, symmetric_fine: bool = False) -> None:
+    def __init__(self, max_size: int, threshold: float, border_rm: int, symmetric_fine: bool = False,
+                 max_fine_std: float | None = None) -> None:
         self.max_size = int(max_size)
         self.threshold = float(threshold)
         self.border_rm = int(border_rm)
         self.symmetric_fine = bool(symmetric_fine)
+        self.max_fine_std = None if max_fine_std is None else float(max_fine_std)
+        if self.max_fine_std is not None and not self.max_fine_std > 0:
+            raise InputError(f"--max-fine-std {self.max_fine_std} must be positive (half-window units)")
         if self.max_size < self.coarse_stride:
             raise InputError(f"--max-size {self.max_size} is smaller than the model's stride ({self.coarse_stride} px)")
         if not 0.0 <= self.threshold < 1.0:
@@ -361,15 +381,27 @@ class LoftrPipeline:
             raise ModelError(f"fine stage returned shape {expec.shape} for {len(i_ids)} matches")
         return expec
 
-    def fine_offsets(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:
-        """(M, 2) offset (dx, dy) of each match's image1 point from its cell ``c1``, in half-window
-        units (multiply by ``(fine_window // 2) * fine_stride`` for pixels): the one-way fine
-        expectation, or with ``symmetric_fine`` the mean of both ways (see the class docstring)."""
-        forward = self._fine_checked(state, i_ids, j_ids)[:, :2]
+    def fine_refine(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(offsets (M, 2), std (M,))``: the offset (dx, dy) of each match's image1 point from its
+        cell ``c1`` and the fine stage's std, both in half-window units (multiply by
+        ``(fine_window // 2) * fine_stride`` for pixels). One way: the fine expectation and its std;
+        with ``symmetric_fine``: the inverse-variance mean of both ways and the larger std (see
+        the class docstring)."""
+        forward = self._fine_checked(state, i_ids, j_ids)
+        std_f = forward[:, 2] if forward.shape[1] > 2 else np.ones(len(forward))
         if not self.symmetric_fine:
-            return forward
-        backward = self._fine_checked(self._swap_state(state), j_ids, i_ids)[:, :2]
-        return 0.5 * (forward - backward)
+            return forward[:, :2], std_f
+        backward = self._fine_checked(self._swap_state(state), j_ids, i_ids)
+        std_b = backward[:, 2] if backward.shape[1] > 2 else np.ones(len(backward))
+        # the std floor keeps a degenerate one-hot heat map (std 0) from taking all the weight
+        w_f = 1.0 / np.maximum(std_f, 1e-3) ** 2
+        w_b = 1.0 / np.maximum(std_b, 1e-3) ** 2
+        offsets = (w_f[:, None] * forward[:, :2] - w_b[:, None] * backward[:, :2]) / (w_f + w_b)[:, None]
+        return offsets, np.maximum(std_f, std_b)
+
+    def fine_offsets(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:
+        """(M, 2) offsets of :meth:`fine_refine`, without the std."""
+        return self.fine_refine(state, i_ids, j_ids)[0]
 
     def _cell_valid(self, valid: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
         stride, off = self.coarse_stride, self.coarse_offset
@@ -406,7 +438,7 @@ class LoftrPipeline:
         if len(i_ids) == 0:
             info.update(seconds=time.perf_counter() - t_start, seconds_coarse=t_coarse - t_start)
             return Matches.empty(**info)
-        offsets = self.fine_offsets(state, i_ids, j_ids)
+        offsets, fine_std = self.fine_refine(state, i_ids, j_ids)
         wc = pair.grid[1]
         p0 = cell_centres(i_ids, wc, self.coarse_stride, self.coarse_offset)
         half = (self.fine_window // 2) * self.fine_stride
@@ -418,6 +450,10 @@ class LoftrPipeline:
         ok = np.zeros(len(xy), bool)
         ok[inside] = pair.valid1[xy[inside, 1], xy[inside, 0]]
         keep &= ok
+        if self.max_fine_std is not None:
+            sharp = fine_std <= self.max_fine_std
+            info["fine_std_dropped"] = int(np.count_nonzero(keep & ~sharp))
+            keep &= sharp
         info.update(seconds=time.perf_counter() - t_start, seconds_coarse=t_coarse - t_start)
         matches = Matches(p0[keep], p1[keep], np.clip(mconf[keep], 0.0, 1.0), info)
         return matches.scaled(pair.scale0, pair.scale1)
@@ -435,7 +471,8 @@ class LoftrOnnxMatcher(LoftrPipeline):
 
     def __init__(self, model_path: str | os.PathLike | None = None, max_size: int = 1024,
                  threshold: float | None = None, providers: list[str] | None = None,
-                 border_rm: int | None = None, symmetric_fine: bool = False) -> None:
+                 border_rm: int | None = None, symmetric_fine: bool = False,
+                 max_fine_std: float | None = None) -> None:
         import onnxruntime as ort
 
         self.manifest: ModelManifest = read_manifest(find_manifest(model_path))
@@ -444,7 +481,7 @@ class LoftrOnnxMatcher(LoftrPipeline):
         self.coarse_stride, self.fine_stride = m.coarse_stride, m.fine_stride
         self.fine_window, self.coarse_offset = m.fine_window, m.coarse_offset
         super().__init__(max_size, m.threshold if threshold is None else threshold,
-                         m.border_rm if border_rm is None else border_rm, symmetric_fine)
+                         m.border_rm if border_rm is None else border_rm, symmetric_fine, max_fine_std)
         providers = list(providers) if providers else ["CPUExecutionProvider"]
         self._coarse = self._session(ort, m.coarse, providers)
         self._fine = self._session(ort, m.fine, providers)
@@ -511,5 +548,5 @@ class LoftrOnnxMatcher(LoftrPipeline):
 
 @register_matcher("loftr")
 def _make_loftr(**options) -> LoftrOnnxMatcher:
-    allowed = ("model_path", "max_size", "threshold", "providers", "border_rm", "symmetric_fine")
+    allowed = ("model_path", "max_size", "threshold", "providers", "border_rm", "symmetric_fine", "max_fine_std")
     return LoftrOnnxMatcher(**{k: v for k, v in options.items() if k in allowed and v is not None})
