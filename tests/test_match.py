@@ -130,6 +130,19 @@ def test_onnx_recovers_translation(patch_model):
     assert np.all(m.confidence > 0.2) and np.all(m.confidence <= 1.0)
 
 
+def test_max_fine_std_needs_a_fine_stage_that_reports_std(patch_model):
+    class NoStd(LoftrOnnxMatcher):
+        def _run_fine(self, state, i_ids, j_ids):
+            return super()._run_fine(state, i_ids, j_ids)[:, :2]
+
+    im0, im1 = shifted_pair()
+    assert len(NoStd(patch_model).match(im0, im1)) > 100
+    with pytest.raises(ModelError, match="returns no std"):
+        NoStd(patch_model, max_fine_std=0.9).match(im0, im1)
+    with pytest.raises(InputError, match="must be positive"):
+        LoftrOnnxMatcher(patch_model, max_fine_std=-1)
+
+
 def test_onnx_maps_back_to_full_resolution(patch_model):
     im0, im1 = shifted_pair()
     up0 = cv2.resize(im0, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)

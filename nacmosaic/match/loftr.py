@@ -388,16 +388,25 @@ class LoftrPipeline:
         with ``symmetric_fine``: the inverse-variance mean of both ways and the larger std (see
         the class docstring)."""
         forward = self._fine_checked(state, i_ids, j_ids)
-        std_f = forward[:, 2] if forward.shape[1] > 2 else np.ones(len(forward))
+        std_f = self._fine_std(forward)
         if not self.symmetric_fine:
             return forward[:, :2], std_f
         backward = self._fine_checked(self._swap_state(state), j_ids, i_ids)
-        std_b = backward[:, 2] if backward.shape[1] > 2 else np.ones(len(backward))
+        std_b = self._fine_std(backward)
         # the std floor keeps a degenerate one-hot heat map (std 0) from taking all the weight
         w_f = 1.0 / np.maximum(std_f, 1e-3) ** 2
         w_b = 1.0 / np.maximum(std_b, 1e-3) ** 2
         offsets = (w_f[:, None] * forward[:, :2] - w_b[:, None] * backward[:, :2]) / (w_f + w_b)[:, None]
         return offsets, np.maximum(std_f, std_b)
+
+    def _fine_std(self, expec: np.ndarray) -> np.ndarray:
+        # a fine stage that reports no std (only dx, dy) counts as equally sure of every match,
+        # which cannot honour a std limit
+        if expec.shape[1] > 2:
+            return expec[:, 2]
+        if self.max_fine_std is not None:
+            raise ModelError("this model's fine stage returns no std, so --max-fine-std cannot be applied")
+        return np.ones(len(expec))
 
     def fine_offsets(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:
         """(M, 2) offsets of :meth:`fine_refine`, without the std."""
