@@ -351,7 +351,7 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     both = LoftrOnnxMatcher(info["sidecar"], threshold=0.0, symmetric_fine=True)
     coarse, state = both._run_coarse(pair.tensor0, pair.tensor1)
     ii, jj, _ = both.coarse_matches(pair, coarse)
-    offsets = both.fine_offsets(state, ii, jj)
+    offsets, std = both.fine_refine(state, ii, jj)
     with torch.no_grad():
         _, _, f0, f1 = model.forward_coarse_features(t0, t1)
         zeros = torch.zeros(len(ii), dtype=torch.int64)
@@ -369,7 +369,6 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     assert all(np.allclose(q, expected[tuple(p)], atol=1e-3) for p, q in zip(two_way.points0, two_way.points1))
 
     # 5. max_fine_std drops exactly the matches whose larger std of the two ways exceeds it
-    _, std = both.fine_refine(state, ii, jj)
     assert np.allclose(std, np.maximum(r01[:, 2], r10[:, 2]), atol=1e-4)
     limit = float(np.median(std))
     both.max_fine_std = limit

@@ -409,10 +409,6 @@ class LoftrPipeline:
             raise ModelError("this model's fine stage returns no std, so --max-fine-std cannot be applied")
         return np.ones(len(expec))
 
-    def fine_offsets(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:
-        """(M, 2) offsets of :meth:`fine_refine`, without the std."""
-        return self.fine_refine(state, i_ids, j_ids)[0]
-
     def _cell_valid(self, valid: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
         stride, off = self.coarse_stride, self.coarse_offset
         rows = np.clip(np.round(np.arange(grid[0]) * stride + off).astype(int), 0, valid.shape[0] - 1)
