@@ -64,7 +64,7 @@ import torch
 from nacmosaic.atomic import atomic_output
 from nacmosaic.errors import InputError, OutputError
 from nacmosaic.match.base import Matcher, Matches, get_matcher
-from nacmosaic.match.loftr import CoarseFeatures, LoftrPipeline
+from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, CoarseFeatures, LoftrPipeline
 from nacmosaic.progress import track
 
 log = logging.getLogger(__name__)
@@ -217,8 +217,6 @@ def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher 
             matcher.symmetric_fine = True
             note = f"{note}, two-way fine refinement"
         if SHARP_SUFFIX in suffixes:
-            from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD
-
             matcher.max_fine_std = DEFAULT_MAX_FINE_STD
             note = f"{note}, fine std <= {DEFAULT_MAX_FINE_STD}"
         return matcher, note
@@ -418,8 +416,6 @@ def matcher_fingerprint(spec: str) -> str:
         if TWO_WAY_SUFFIX in suffixes:
             parts.append(f"two-way fine {TWO_WAY_COMBINATION}")
         if SHARP_SUFFIX in suffixes:
-            from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD
-
             parts.append(f"max fine std {DEFAULT_MAX_FINE_STD}")
         if COHERENT_SUFFIX in suffixes:
             from nacmosaic.match.coherence import CoherenceConfig
