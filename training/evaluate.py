@@ -453,7 +453,7 @@ class ResultsJournal:
         self.settings = {"max_size": config.max_size, "thresholds_px": list(config.thresholds_px),
                          "sweep": list(config.sweep)}
         self._line_ended = False
-        self._earlier_lines: list[str] | None = None
+        self._earlier_records: list[dict] | None = None
 
     def earlier(self, data: Path, set_name: str, label: str,
                 fingerprint: str) -> dict[int, tuple[PairResult, list[SweepPoint]]]:
@@ -461,12 +461,16 @@ class ResultsJournal:
         that do not parse (a run killed mid-write) or do not fit are ignored; the last line of a
         pair wins."""
         found = {}
-        if self._earlier_lines is None:
-            # read once: what this run appends belongs to other (set, matcher) keys
-            self._earlier_lines = self.path.read_text().splitlines() if self.path.is_file() else []
-        for line in self._earlier_lines:
+        if self._earlier_records is None:
+            # read and parse once: what this run appends belongs to other (set, matcher) keys
+            self._earlier_records = []
+            for line in self.path.read_text().splitlines() if self.path.is_file() else []:
+                try:
+                    self._earlier_records.append(json.loads(line))
+                except ValueError:
+                    continue
+        for rec in self._earlier_records:
             try:
-                rec = json.loads(line)
                 if (rec["data"], rec["set"], rec["matcher"], rec["fingerprint"], rec["settings"]) != (
                         str(data.resolve()), set_name, label, fingerprint, self.settings):
                     continue
