@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -113,6 +114,16 @@ def test_match_sift_on_png(tmp_path):
     m = read_matches_csv(out)
     assert len(m) > 20
     assert np.mean(np.linalg.norm(m.points1 - m.points0 - np.asarray(SHIFT), axis=1) < 1.0) > 0.9
+
+
+def test_reading_a_png_warns_about_nothing(tmp_path):
+    """A PNG has no geotransform; matching does not need one, so rasterio's warning is not shown."""
+    p = tmp_path / "plain.png"
+    cv2.imwrite(str(p), np.full((40, 48), 128, np.uint8))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        image = read_raster(p)
+    assert image.data.shape == (40, 48) and image.mask.all()
 
 
 def test_band_choice_and_errors(patch_model, tmp_path):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,13 +63,17 @@ def read_raster(path: str | os.PathLike, band: int | None = None, max_size: int 
     """
     import rasterio
     from rasterio.enums import Resampling
-    from rasterio.errors import RasterioIOError
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
     p = Path(path)
     if not p.exists():
         raise RasterReadError(f"{p}: file not found")
     try:
-        with rasterio.open(p) as ds:
+        with warnings.catch_warnings():
+            # Matching works in pixels: a PNG or an unprojected cube needs no geotransform.
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            ds = rasterio.open(p)
+        with ds:
             bands = _band_choice(ds, p, band)
             h, w = ds.height, ds.width
             out_h, out_w = h, w
