@@ -100,7 +100,7 @@ def register(app: typer.Typer) -> None:
                                                   "last cross-attention layer's weights and the confidence row."),
         model: Optional[Path] = typer.Option(None, "--model", help="Without --checkpoint: exported model whose "
                                              "confidence row is shown (default: the bundled model)."),
-        max_size: int = typer.Option(640, "--max-size", help="Longest working side in pixels."),
+        max_size: int = typer.Option(1024, "--max-size", help="Longest working side in pixels (as in match)."),
         top: int = typer.Option(50, "--top", help="Number of strongest locations to mark."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing picture."),
     ) -> None:

@@ -77,6 +77,7 @@ def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: lis
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import PowerNorm
 
     fig, axes = plt.subplots(1, 1 + len(maps), figsize=(5.2 * (1 + len(maps)), 4.6))
     axes[0].imshow(image0, cmap="gray")
@@ -88,14 +89,21 @@ def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: lis
         ax.imshow(image1, cmap="gray")
         # a cell centred on pixel stride*c covers [stride*c - stride/2, stride*c + stride/2]
         ext = (-stride / 2, heat.shape[1] * stride - stride / 2, heat.shape[0] * stride - stride / 2, -stride / 2)
-        im = ax.imshow(heat, cmap="jet", alpha=0.5, extent=ext, interpolation="nearest")
+        # a confident row is one hot cell among thousands near zero: a square-root colour scale
+        # keeps its neighbourhood visible; the colour bar still reads in the map's own units
+        finite = heat[np.isfinite(heat)]
+        vmax = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+        im = ax.imshow(heat, cmap="jet", alpha=0.5, extent=ext, interpolation="nearest",
+                       norm=PowerNorm(0.5, vmin=0.0, vmax=vmax))
         flat = np.where(np.isfinite(heat), heat, -np.inf).ravel()
         best = np.argsort(flat)[::-1][:top]
         ys, xs = np.divmod(best, heat.shape[1])
         ax.scatter(xs * stride, ys * stride, s=14, facecolors="none", edgecolors="white", linewidths=0.8)
+        ax.scatter(xs[:1] * stride, ys[:1] * stride, s=160, marker="*", facecolors="yellow", edgecolors="black",
+                   linewidths=0.8)
         ax.set_xlim(-0.5, w1 - 0.5)
         ax.set_ylim(h1 - 0.5, -0.5)
-        ax.set_title(f"B: {title} (top {len(best)} circled)", fontsize=9)
+        ax.set_title(f"B: {title} (top {len(best)} circled, peak {flat[best[0]]:.3g} starred)", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.035)
     for ax in axes:
         ax.set_xticks([])
@@ -109,13 +117,14 @@ def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: lis
 
 def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[float, float],
             out: str | os.PathLike, checkpoint: str | os.PathLike | None = None, model_path=None,
-            max_size: int = 640, top: int = 50, overwrite: bool = False) -> dict:
+            max_size: int = 1024, top: int = 50, overwrite: bool = False) -> dict:
     """Write the attention figure for ``point`` (x, y full-resolution pixels of ``path0``).
 
     With ``checkpoint`` (a torch checkpoint): linear-attention weights of the last coarse cross layer
     and the confidence row; without: the confidence row of the ONNX model (``model_path`` or the
     bundled one). Returns the query cell, its working-image position and the top locations in
-    ``path1`` (full-resolution pixels)."""
+    ``path1`` (full-resolution pixels). ``max_size`` defaults to ``nacmosaic match``'s, so the figure
+    shows the working image that matching used."""
     out = check_output_path(out, [path0, path1], overwrite)
     if top < 1:
         raise InputError(f"--top {top} must be at least 1")
