@@ -161,7 +161,9 @@ def _pixel_size_in(frame: Frame, crs: CRS | None) -> float:
         return frame.pixel_size
     cx, cy = (frame.width - 1) / 2, (frame.height - 1) / 2
     m = frame_to_map(frame, np.array([[cx, cy], [cx + 1, cy], [cx, cy + 1]]), crs)
-    return float(math.sqrt(abs(np.cross(m[1] - m[0], m[2] - m[0]))))
+    (ax, ay), (bx, by) = m[1] - m[0], m[2] - m[0]
+    # one input pixel's area in map units (2D cross product), as a square's side
+    return float(math.sqrt(abs(ax * by - ay * bx)))
 
 
 def footprint(frame: Frame, grid: MosaicGrid) -> Footprint:

@@ -59,7 +59,7 @@ def _truth_offset(truth, report):
     anchor = report["anchors"][0]
     rec = next(f for f in truth["frames"] if f["file"] == anchor)
     written, true = Affine(*rec["written_transform"]), Affine(*rec["true_transform"])
-    return np.subtract(written * (0, 0), true * (0, 0))
+    return np.subtract(written @ (0, 0), true @ (0, 0))
 
 
 def test_recovered_transforms_match_truth(built):
@@ -73,8 +73,8 @@ def test_recovered_transforms_match_truth(built):
         assert row["status"] == "registered", (rec["file"], report["pairs"])
         assert row["affine_fit_max_error_px"] < 0.05
         final, true = Affine(*row["transform"]), Affine(*rec["true_transform"])
-        got = np.array([final * tuple(p) for p in pts])
-        want = np.array([true * tuple(p) for p in pts]) + offset
+        got = np.array([final @ tuple(p) for p in pts])
+        want = np.array([true @ tuple(p) for p in pts]) + offset
         rms_px = float(np.sqrt(np.mean(np.sum((got - want) ** 2, axis=1)))) / SCENE.pixel_size
         assert rms_px < 0.5, f"{rec['file']}: RMS {rms_px:.2f} px from the truth"
     # The input errors were 5-50 px, so the build really moved the frames.
@@ -107,8 +107,8 @@ def test_mosaic_pixels_line_up_with_a_render(built):
         ref_on_mosaic = cv2.remap(ref, dx, dy, cv2.INTER_LINEAR)
         # A window at the frame's (corrected) centre, where the frame itself is composited.
         final = Affine(*by_name[rec["file"]]["transform"])
-        cx, cy = final * (SCENE.frame_width / 2, SCENE.frame_height / 2)
-        c, r = ~mt * (cx, cy)
+        cx, cy = final @ (SCENE.frame_width / 2, SCENE.frame_height / 2)
+        c, r = ~mt @ (cx, cy)
         c, r = int(c), int(r)
         win = (slice(r - 64, r + 64), slice(c - 64, c + 64))
         assert valid[win].all()
@@ -205,7 +205,7 @@ def test_reference_map_ties_the_mosaic_to_the_truth(scene, tmp_path):
     for row in report["frames"]:
         rec = next(f for f in truth["frames"] if f["file"] == row["name"])
         final, true = Affine(*row["transform"]), Affine(*rec["true_transform"])
-        d = np.array([np.subtract(final * p, true * p) for p in zip(xs.ravel(), ys.ravel())]) / SCENE.pixel_size
+        d = np.array([np.subtract(final @ p, true @ p) for p in zip(xs.ravel(), ys.ravel())]) / SCENE.pixel_size
         rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
         assert rms < 0.5, f"{row['name']}: {rms:.2f} px from the truth"
         # It moved by its known error: shift = -error (pixels, x right / y down).
@@ -548,8 +548,8 @@ def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
         row = by_name[rec["file"]]
         assert row["status"] == "registered", (rec["file"], report["pairs"])
         final, true = Affine(*row["transform"]), Affine(*rec["true_transform"])
-        got = np.array([final * tuple(p) for p in pts])
-        want = np.array([true * tuple(p) for p in pts]) + offset
+        got = np.array([final @ tuple(p) for p in pts])
+        want = np.array([true @ tuple(p) for p in pts]) + offset
         rms_px = float(np.sqrt(np.mean(np.sum((got - want) ** 2, axis=1)))) / pixel
         assert rms_px < 0.5, f"{rec['file']}: RMS {rms_px:.2f} px from the truth"
     wide = [p for p in report["pairs"] if p["accepted"] and p["sun_azimuth_difference_deg"] >= 144]

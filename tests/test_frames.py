@@ -130,7 +130,7 @@ def test_float_nan_pixels_are_invalid(tmp_path):
 def test_source_coords_follow_pixel_centre_convention(tmp_path):
     f = open_frame(_write(tmp_path / "c.tif", _ramp()))
     # The centre of pixel (col 2, row 3) is at transform * (2.5, 3.5).
-    mx, my = f.transform * (2.5, 3.5)
+    mx, my = f.transform @ (2.5, 3.5)
     sx, sy = source_coords(f, np.array([mx]), np.array([my]), f.crs)
     assert sx[0] == pytest.approx(2.0) and sy[0] == pytest.approx(3.0)
 
