@@ -139,6 +139,7 @@ def test_band_choice_and_errors(patch_model, tmp_path):
     tiny = write_tif(tmp_path / "tiny.tif", np.ones((5, 40), np.uint8))
     result, lines = run("match", one, tiny, "-o", tmp_path / "y.csv", "--model", patch_model)
     assert result.exit_code == 1 and "smaller than the model's stride" in lines[-1] and len(lines) == 1
+    assert "tiny.tif: image of 40x5 pixels" in lines[-1]  # named by file, not as the matcher's image1
     junk = tmp_path / "junk.tif"
     junk.write_bytes(b"definitely not a raster")
     result, lines = run("match", junk, one, "-o", tmp_path / "z.csv", "--matcher", "sift")

@@ -164,7 +164,15 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
         m = CoherentMatcher(m)
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
-    result = m.match(a.data, b.data, a.mask, b.mask)
+    try:
+        result = m.match(a.data, b.data, a.mask, b.mask)
+    except InputError as err:
+        # the matcher knows its inputs as image0 / image1; the user knows them by file name
+        text = str(err)
+        for label, path in (("image0: ", path0), ("image1: ", path1)):
+            if text.startswith(label):
+                raise InputError(f"{path}: {text[len(label):]}") from None
+        raise
     if max_fine_std is not None:
         log.info("fine std above %g: %d matches dropped", max_fine_std, result.info.get("fine_std_dropped", 0))
     if coherent:
