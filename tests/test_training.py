@@ -97,12 +97,19 @@ def test_interrupt_and_resume_continue_the_same_run(tmp_path, pool):
 def test_bad_checkpoints_raise_model_error(tmp_path):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(ModelError, match="junk.pt"):
+    with pytest.raises(ModelError, match="junk.pt: not a readable checkpoint: not a PyTorch checkpoint"):
         load_checkpoint(junk)
-    with pytest.raises(ModelError, match="not found"):
-        load_checkpoint(tmp_path / "missing.pt")
     tiny = build_model("tiny")
     save_checkpoint(tmp_path / "tiny.pt", tiny)
+    whole = (tmp_path / "tiny.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ModelError, match="cut.pt: not a readable checkpoint: truncated or corrupt"):
+        load_checkpoint(tmp_path / "cut.pt")
+    torch.save({"state_dict": {}, "module": torch.nn.Linear(2, 2)}, tmp_path / "pickled.pt")
+    with pytest.raises(ModelError, match=r"holds a Python object \(torch.nn.modules.linear.Linear\)"):
+        load_checkpoint(tmp_path / "pickled.pt")
+    with pytest.raises(ModelError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
     with pytest.raises(ModelError, match="does not match"):
         load_checkpoint(tmp_path / "tiny.pt", expect_config="lite")
     # weights of one config under another config's name

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -35,17 +37,33 @@ def save_checkpoint(path: str | os.PathLike, model: LoFTRMatcher, optimizer: tor
         torch.save(payload, tmp)
 
 
+def _load_problem(err: BaseException) -> str:
+    """One short reason for a failed ``torch.load``, without torch's paragraphs of advice."""
+    text = str(err).strip()
+    unsafe = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    if unsafe:
+        return f"holds a Python object ({unsafe.group(1)}), not only tensors and plain values; not unpickled"
+    if "WeightsUnpickler error" in text:
+        return "not a PyTorch checkpoint (its contents do not unpickle)"
+    if "central directory" in text or isinstance(err, (zipfile.BadZipFile, EOFError)):
+        return "truncated or corrupt (incomplete zip archive)"
+    first = text.splitlines()[0] if text else type(err).__name__
+    return first[:160]
+
+
 def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
     """The raw checkpoint dict (``weights_only=True``); :class:`ModelError` if unreadable."""
     p = Path(path)
     if not p.is_file():
         raise ModelError(f"{p}: checkpoint not found")
     try:
-        data = torch.load(p, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():
+            # torch warns about pickle protocols on files it then refuses anyway; the error says why
+            warnings.simplefilter("ignore", UserWarning)
+            data = torch.load(p, map_location=map_location, weights_only=True)
     except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, OSError, ValueError,
             AttributeError, TypeError) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ModelError(f"{p}: not a readable checkpoint ({first[:160]})") from None
+        raise ModelError(f"{p}: not a readable checkpoint: {_load_problem(err)}") from None
     if not isinstance(data, dict) or not isinstance(data.get("state_dict"), dict):
         raise ModelError(f"{p}: not a LoFTR checkpoint (no state_dict)")
     return data
