@@ -62,7 +62,8 @@ def _pixel_size(path: str, transform, pixel_size: float | None) -> float:
     """Metres per pixel from a north-up, square-pixel transform."""
     if transform.is_identity:
         if pixel_size is None:
-            raise RasterReadError(f"{path}: has no geotransform; pass pixel_size to read it")
+            raise RasterReadError(f"{path}: has no geotransform, so its metres per pixel are unknown "
+                                  "(georeference it first, e.g. with gdal_edit.py -a_ullr and -a_srs)")
         return float(pixel_size)
     if transform.b != 0 or transform.d != 0:
         raise RasterReadError(f"{path}: rotated or sheared geotransform {tuple(transform)[:6]} is not supported")

@@ -191,7 +191,7 @@ def test_ungeoreferenced_needs_pixel_size(tmp_path):
         dst = rasterio.open(path, "w", driver="GTiff", width=8, height=4, count=1, dtype="float32")
     with dst:
         dst.write(np.full((4, 8), 3.0, np.float32), 1)
-    with pytest.raises(RasterReadError, match="pixel_size"):
+    with pytest.raises(RasterReadError, match="no geotransform, so its metres per pixel are unknown"):
         read_dem(path)
     dem = read_dem(path, pixel_size=1.5)
     assert dem.pixel_size == 1.5 and dem.transform is None and dem.crs is None
