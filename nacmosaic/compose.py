@@ -28,6 +28,7 @@ from nacmosaic.frames import Frame
 from nacmosaic.geometry import apply, warp_to_grid
 from nacmosaic.overlap import MosaicGrid, frame_edge_points, frame_to_map
 from nacmosaic.progress import track
+from nacmosaic.rasters import open_raster
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +108,7 @@ def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype:
     tiles = list(_tiles(grid.width, grid.height, tile))
     written = 0
     try:
-        with rasterio.open(dst, "w", **output_profile(grid, dtype, nodata)) as out:
+        with open_raster(dst, "w", **output_profile(grid, dtype, nodata)) as out:
             for c, r, w, h in track(tiles, "compose tiles", len(tiles)):
                 hc0, hr0 = c - halo, r - halo
                 hw, hh = w + 2 * halo, h + 2 * halo

@@ -13,22 +13,21 @@ import json
 import logging
 import math
 import os
-import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
-import rasterio
 from affine import Affine
 from rasterio.crs import CRS
 from rasterio._err import CPLE_BaseError
 from rasterio.enums import Resampling
-from rasterio.errors import NotGeoreferencedWarning, RasterioError, RasterioIOError
+from rasterio.errors import RasterioError, RasterioIOError
 from rasterio.windows import Window
 
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
+from nacmosaic.rasters import open_raster
 from nacmosaic.geo import map_to_pixel_centre
 
 log = logging.getLogger(__name__)
@@ -91,11 +90,7 @@ def open_frame(path: str | os.PathLike, sun_table: Mapping[str, Sun] | None = No
     if p.is_dir():
         raise UnsupportedFormatError(f"{p}: is a directory, expected a raster file")
     try:
-        with warnings.catch_warnings():
-            # A missing geotransform is reported by open_frames, in its own words.
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            ds = rasterio.open(p)
-        with ds:
+        with open_raster(p) as ds:
             if ds.count < 1 or ds.width < 2 or ds.height < 2:
                 raise UnsupportedFormatError(f"{p}: raster has no usable band")
             crs = ds.crs
@@ -320,7 +315,7 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     out_w, out_h = max(int(round(win_w / dec)), 1), max(int(round(win_h / dec)), 1)
     sx, sy = win_w / out_w, win_h / out_h
     try:
-        with rasterio.open(frame.path) as ds:
+        with open_raster(frame.path) as ds:
             win = Window(x0, y0, win_w, win_h)
             kw = dict(window=win, out_shape=(out_h, out_w), resampling=Resampling.average) if dec > 1 else dict(window=win)
             data = ds.read(1, masked=False, **kw).astype(np.float32, copy=False)
@@ -376,7 +371,7 @@ def frame_stats(frame: Frame, max_side: int = 512) -> FrameStats:
     dec = max(dec, 1.0)
     out_w, out_h = max(int(frame.width / dec), 2), max(int(frame.height / dec), 2)
     try:
-        with rasterio.open(frame.path) as ds:
+        with open_raster(frame.path) as ds:
             data = ds.read(1, out_shape=(out_h, out_w), resampling=Resampling.nearest).astype(np.float64)
             mask = ds.read_masks(1, out_shape=(out_h, out_w), resampling=Resampling.nearest) > 0
     except RasterioError as err:

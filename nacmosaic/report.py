@@ -9,11 +9,11 @@ import math
 from pathlib import Path
 
 import numpy as np
-import rasterio
 from rasterio.enums import Resampling
 
 from nacmosaic.atomic import atomic_output
 from nacmosaic.match.base import to_uint8
+from nacmosaic.rasters import open_raster
 
 
 def report_path(output: Path) -> Path:
@@ -56,7 +56,7 @@ def write_preview(mosaic: Path, path: Path, max_side: int = 1024) -> None:
     stretched by robust percentiles; nodata is transparent."""
     from PIL import Image
 
-    with rasterio.open(mosaic) as ds:
+    with open_raster(mosaic) as ds:
         scale = max(ds.width, ds.height) / max_side
         scale = max(scale, 1.0)
         shape = (max(int(ds.height / scale), 1), max(int(ds.width / scale), 1))

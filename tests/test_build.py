@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import cv2
@@ -508,10 +509,14 @@ def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path)
         ds.update_tags(**tags)
     out = tmp_path / "m.tif"
     # B lies 160 px east of A; without georeferencing it starts on top of A.
-    result = _invoke(["build", a, bare, "-o", out, "--matcher", "sift", "--model", "translation",
-                      "--search-margin", "400"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = _invoke(["build", a, bare, "-o", out, "--matcher", "sift", "--model", "translation",
+                          "--search-margin", "400"])
     assert result.exit_code == 0, result.output
     assert "bare_B.tif has no georeferencing" in " ".join(result.output.split())
+    # said once in our words, not again by rasterio on every read of the file
+    assert not [w for w in caught if issubclass(w.category, rasterio.errors.NotGeoreferencedWarning)]
     rows = {f["name"]: f for f in json.loads((tmp_path / "m.report.json").read_text())["frames"]}
     assert rows["bare_B.tif"]["georeferenced"] is False and rows["bare_B.tif"]["status"] == "registered"
     step = SCENE.frame_width * (1 - SCENE.overlap_x)

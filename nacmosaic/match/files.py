@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from nacmosaic.atomic import atomic_output, check_output_path
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.match.base import Matches, get_matcher
 from nacmosaic.match.coherence import CoherentMatcher
+from nacmosaic.rasters import open_raster
 
 log = logging.getLogger(__name__)
 
@@ -61,19 +61,14 @@ def read_raster(path: str | os.PathLike, band: int | None = None, max_size: int 
     ``max_size``: when the longest side exceeds it, read decimated (GDAL average resampling) so the
     longest side is about ``max_size``; a full NAC frame is never read whole.
     """
-    import rasterio
     from rasterio.enums import Resampling
-    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import RasterioIOError
 
     p = Path(path)
     if not p.exists():
         raise RasterReadError(f"{p}: file not found")
     try:
-        with warnings.catch_warnings():
-            # Matching works in pixels: a PNG or an unprojected cube needs no geotransform.
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            ds = rasterio.open(p)
-        with ds:
+        with open_raster(p) as ds:
             bands = _band_choice(ds, p, band)
             h, w = ds.height, ds.width
             out_h, out_w = h, w
