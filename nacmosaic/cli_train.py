@@ -57,6 +57,9 @@ def register(app: typer.Typer) -> None:
                                              "of pairs from 30 to 180 deg over this many steps (0 = off)."),
         hard_fraction: float = typer.Option(0.0, "--hard-fraction", help="Share of pairs drawn with sun "
                                             "azimuths at least 90 deg apart (0 = uniform draw)."),
+        min_lit_fraction: float = typer.Option(0.5, "--min-lit-fraction", help="Share of a coarse cell's "
+                                               "pixels that must be sunlit in both images for it to be a "
+                                               "ground-truth match."),
         train_seeds: str = typer.Option("1,2,3,4", "--train-seeds", help="Procedural DEM seeds of the pool."),
         val_seed: int = typer.Option(1000, "--val-seed", help="Unseen procedural DEM seed for validation."),
         dem_size: int = typer.Option(1024, "--dem-size", help="Side of the procedural DEMs in pixels (10 m/px)."),
@@ -73,6 +76,7 @@ def register(app: typer.Typer) -> None:
                               max_minutes=max_minutes, time_budget_min=time_budget, fine_start=fine_start,
                               fine_ce_weight=fine_ce_weight, max_fine_matches=max_fine_matches,
                               curriculum_steps=curriculum_steps, hard_fraction=hard_fraction,
+                              min_lit_fraction=min_lit_fraction,
                               train_seeds=_parse_seeds(train_seeds), val_seed=val_seed, dem_size=dem_size,
                               val_pairs=val_pairs, val_crop=val_crop)
         state = "interrupted" if summary.get("interrupted") else "stopped"

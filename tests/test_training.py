@@ -285,3 +285,32 @@ def test_max_fine_matches_must_be_positive():
     TrainConfig(out="x", loss=LossConfig(max_fine_matches=2048)).validate()
     with pytest.raises(InputError, match="--max-fine-matches 0"):
         TrainConfig(out="x", loss=LossConfig(max_fine_matches=0)).validate()
+
+
+def test_min_lit_fraction_decides_which_partly_lit_cells_are_matches(pool):
+    import dataclasses
+
+    import numpy as np
+
+    from training.data import sample_batch
+    from training.train import train_step
+
+    source, _ = pool
+    batch = sample_batch(source, np.random.default_rng(3), 2, augment=False)
+    # columns 3-5 of every 8 sunlit: each anchor-centred 8 x 8 cell (anchors at x = 8c) is 3/8 lit
+    lit = torch.zeros_like(batch.valid0)
+    col = torch.arange(lit.shape[-1]) % 8
+    lit[..., (col >= 3) & (col <= 5)] = True
+    striped = dataclasses.replace(batch, valid0=batch.valid0 & lit, valid1=batch.valid1 & lit)
+
+    def gt_matches(fraction):
+        torch.manual_seed(0)
+        model = build_model("tiny")
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        cfg = TrainConfig(out="x", model="tiny", min_lit_fraction=fraction, data_config=DCFG)
+        return train_step(model, striped, opt, cfg, 0, torch.Generator().manual_seed(0))["gt_matches"]
+
+    assert gt_matches(0.5) == 0
+    assert gt_matches(0.25) > 0
+    with pytest.raises(InputError, match="--min-lit-fraction 0"):
+        TrainConfig(out="x", min_lit_fraction=0.0).validate()

@@ -47,7 +47,9 @@ class TrainConfig:
     counts (coarse-first curriculum); ``curriculum_steps`` > 0 widens the largest sun azimuth
     difference of training pairs linearly from ``curriculum_start_deg`` to 180 deg over that many
     steps (illumination curriculum); ``hard_fraction`` of the pairs are drawn with sun azimuths at
-    least 90 deg apart (:data:`~training.data.HARD_AZIMUTH_DEG`; 0 = uniform draw); ``max_minutes`` stops this session of the run after that many
+    least 90 deg apart (:data:`~training.data.HARD_AZIMUTH_DEG`; 0 = uniform draw);
+    ``min_lit_fraction``: a coarse cell is a ground-truth match only when at least this share of
+    its 8 x 8 pixels is valid and sunlit in both images (a cell below it is a negative); ``max_minutes`` stops this session of the run after that many
     minutes (checkpoint kept, resumable); ``time_budget_min`` is the wall time of the whole run
     (all sessions): the LR schedule and curriculum follow :func:`progress` and the run ends when
     the budget is spent (not deterministic, unlike a step-only run); ``val_every`` steps between
@@ -67,6 +69,7 @@ class TrainConfig:
     curriculum_steps: int = 0
     curriculum_start_deg: float = 30.0
     hard_fraction: float = 0.0
+    min_lit_fraction: float = 0.5
     seed: int = 0
     device: str = "cpu"
     threads: int = 2
@@ -103,6 +106,8 @@ class TrainConfig:
             raise InputError(f"--max-fine-matches {self.loss.max_fine_matches}: must be at least 1")
         if not 0.0 <= self.hard_fraction <= 1.0:
             raise InputError(f"--hard-fraction {self.hard_fraction}: must lie in [0, 1]")
+        if not 0.0 < self.min_lit_fraction <= 1.0:
+            raise InputError(f"--min-lit-fraction {self.min_lit_fraction}: must lie in (0, 1]")
         if self.val_crop % 8:
             raise InputError(f"val_crop {self.val_crop}: must be a multiple of 8")
         self.data_config.validate()
@@ -142,7 +147,8 @@ def train_step(model, batch, optimizer, cfg: TrainConfig, step: int, generator: 
     dev = next(model.parameters()).device
     model.train()
     im0, im1 = batch.image0.to(dev), batch.image1.to(dev)
-    gt = coarse_targets(batch.mapping, tuple(im0.shape[2:]), batch.valid0, batch.valid1)
+    gt = coarse_targets(batch.mapping, tuple(im0.shape[2:]), batch.valid0, batch.valid1,
+                        min_valid_fraction=cfg.min_lit_fraction)
     conf, ff0, ff1 = model.forward_coarse(im0, im1)
     b, i, j, offsets = fine_targets(gt, cfg.loss.max_fine_matches, generator)
     loss_cfg = cfg.loss if step >= cfg.fine_start else replace(cfg.loss, fine_weight=0.0, fine_ce_weight=0.0)
@@ -438,7 +444,7 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                 threads: int = 2, warmup: int = 200, val_every: int = 250, ckpt_every: int = 500,
                 ckpt_minutes: float = 4.0, max_minutes: float | None = None, time_budget_min: float | None = None,
                 fine_start: int = 0, fine_ce_weight: float = 0.0, max_fine_matches: int = 512,
-                curriculum_steps: int = 0, hard_fraction: float = 0.0,
+                curriculum_steps: int = 0, hard_fraction: float = 0.0, min_lit_fraction: float = 0.5,
                 train_seeds: tuple[int, ...] = (1, 2, 3, 4), val_seed: int = 1000,
                 dem_size: int = 1024, val_pairs: int = 12, val_crop: int = 320,
                 cache_dir: str | None = None) -> dict[str, Any]:
@@ -456,7 +462,7 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                       resume=resume, seed=seed, threads=threads, warmup=warmup, val_every=val_every,
                       ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes, max_minutes=max_minutes,
                       time_budget_min=time_budget_min, fine_start=fine_start, curriculum_steps=curriculum_steps,
-                      hard_fraction=hard_fraction, data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
+                      hard_fraction=hard_fraction, min_lit_fraction=min_lit_fraction, data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
                       data_config=dcfg, loss=LossConfig(fine_ce_weight=fine_ce_weight,
                                                          max_fine_matches=max_fine_matches))
     return train(cfg)
