@@ -27,8 +27,8 @@ from rasterio.errors import RasterioError, RasterioIOError
 from rasterio.windows import Window
 
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
-from nacmosaic.rasters import open_raster
 from nacmosaic.geo import map_to_pixel_centre
+from nacmosaic.rasters import open_raster
 
 log = logging.getLogger(__name__)
 

@@ -49,8 +49,9 @@ class TrainConfig:
     steps (illumination curriculum); ``hard_fraction`` of the pairs are drawn with sun azimuths at
     least 90 deg apart (:data:`~training.data.HARD_AZIMUTH_DEG`; 0 = uniform draw);
     ``min_lit_fraction``: a coarse cell is a ground-truth match only when at least this share of
-    its 8 x 8 pixels is valid and sunlit in both images (a cell below it is a negative); ``max_minutes`` stops this session of the run after that many
-    minutes (checkpoint kept, resumable); ``time_budget_min`` is the wall time of the whole run
+    its 8 x 8 pixels is valid and sunlit in both images (a cell below it is a negative);
+    ``max_minutes`` stops this session of the run after that many minutes (checkpoint kept,
+    resumable); ``time_budget_min`` is the wall time of the whole run
     (all sessions): the LR schedule and curriculum follow :func:`progress` and the run ends when
     the budget is spent (not deterministic, unlike a step-only run); ``val_every`` steps between
     validations on ``val_pairs``
