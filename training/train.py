@@ -463,7 +463,8 @@ def train_synth(out: str | os.PathLike, model: str = "lite", data: str | None = 
                       resume=resume, seed=seed, threads=threads, warmup=warmup, val_every=val_every,
                       ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes, max_minutes=max_minutes,
                       time_budget_min=time_budget_min, fine_start=fine_start, curriculum_steps=curriculum_steps,
-                      hard_fraction=hard_fraction, min_lit_fraction=min_lit_fraction, data=data, dem=dem, val_pairs=val_pairs, val_crop=val_crop,
+                      hard_fraction=hard_fraction, min_lit_fraction=min_lit_fraction, data=data, dem=dem,
+                      val_pairs=val_pairs, val_crop=val_crop,
                       data_config=dcfg, loss=LossConfig(fine_ce_weight=fine_ce_weight,
                                                          max_fine_matches=max_fine_matches))
     return train(cfg)
