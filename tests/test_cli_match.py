@@ -215,3 +215,14 @@ def test_explain_query_on_patch_model_points_at_truth(tmp_path, patch_model):
     assert res["query_working_xy"] == (80, 64)
     # the strongest confidence for the cell at (80, 64) is the cell nearest (90, 58): (88, 56)
     assert np.allclose(res["top_locations"][0], (88, 56))
+
+
+def test_help_quotes_the_std_limit_eval_uses():
+    """The CLI does not import the LoFTR module at start-up (it loads OpenCV), so the help texts
+    write the limit out; this keeps them equal to :data:`DEFAULT_MAX_FINE_STD`."""
+    from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD
+
+    for command in ("match", "eval"):
+        result = runner.invoke(app, [command, "--help"], terminal_width=400)
+        assert result.exit_code == 0
+        assert f"{DEFAULT_MAX_FINE_STD:g}" in " ".join(result.output.split()), command
