@@ -96,3 +96,29 @@ def test_second_round_keeps_a_right_match_crowded_by_wrong_ones():
     keep = coherent_mask(both0, both1, config)
     assert not one_round[27] and keep[27]
     assert keep[:64].all() and not keep[64:].any()
+
+
+def test_for_density_keeps_the_area_a_denser_set_is_judged_over():
+    """A wrong 48 x 48 px patch of ground: 4 matches on a 24 px grid, which 16 / 8 drops; on a grid
+    4 times as dense the same patch holds 16 wrong matches that agree among themselves, of which
+    16 / 8 keeps the middle ones, and the config scaled by 4 drops again, with every right match kept."""
+    def field(step, n_side):
+        p0 = _grid(n_side, step)
+        p1 = p0 + 3.0
+        wrong = (p0[:, 0] > 96) & (p0[:, 0] < 144) & (p0[:, 1] > 96) & (p0[:, 1] < 144)
+        p1[wrong] += np.array([40.0, -25.0])
+        return p0, p1, wrong
+
+    p0, p1, wrong = field(24.0, 10)
+    assert wrong.sum() == 4
+    assert np.array_equal(coherent_mask(p0, p1), ~wrong)
+    p0, p1, wrong = field(12.0, 20)
+    assert wrong.sum() == 16
+    assert coherent_mask(p0, p1)[wrong].sum() >= 4
+    dense = CoherenceConfig().for_density(4)
+    assert (dense.neighbours, dense.min_support) == (64, 32)
+    base = CoherenceConfig()
+    assert (dense.tolerance_px, dense.tolerance_rel) == (base.tolerance_px, base.tolerance_rel)
+    assert np.array_equal(coherent_mask(p0, p1, dense), ~wrong)
+    with pytest.raises(InputError, match="density factor"):
+        CoherenceConfig().for_density(0)
