@@ -101,6 +101,26 @@ def test_match_writes_full_resolution_csv(patch_model, upsampled_pair, tmp_path)
         assert result.exit_code == 1 and why in lines[-1] and len(lines) == 1
 
 
+def test_match_grid_shifts(patch_model, upsampled_pair, tmp_path):
+    """--grid-shifts 4 pools the 8 px grid's matches with those of its three half-cell shifts: in the
+    file's pixels (read at half size) every 8 px instead of every 16."""
+    a, b = upsampled_pair
+    counts = {}
+    for n in (1, 4):
+        out = tmp_path / f"g{n}.csv"
+        result, _ = run("match", a, b, "-o", out, "--model", patch_model, "--max-size", 192, "--all-matches",
+                        "--grid-shifts", n)
+        assert result.exit_code == 0, result.output
+        m = read_matches_csv(out)
+        counts[n] = len(m)
+        assert np.allclose((m.points0 - 0.5) % (16 // (2 if n == 4 else 1)), 0.0)
+    assert 3.5 * counts[1] <= counts[4] <= 4.5 * counts[1]
+    for bad, why in ((["--model", patch_model, "--grid-shifts", 3], "must be 1, 2 or 4"),
+                     (["--matcher", "sift", "--grid-shifts", 2], "--grid-shifts applies to --matcher loftr")):
+        result, lines = run("match", a, b, "-o", tmp_path / "bad.csv", *bad)
+        assert result.exit_code == 1 and why in lines[-1] and len(lines) == 1
+
+
 def test_match_sift_on_png(tmp_path):
     im0, im1 = shifted_pair(240, 320)
     paths = []
@@ -219,10 +239,14 @@ def test_explain_query_on_patch_model_points_at_truth(tmp_path, patch_model):
 
 def test_help_quotes_the_std_limit_eval_uses():
     """The CLI does not import the LoFTR module at start-up (it loads OpenCV), so the help texts
-    write the limit out; this keeps them equal to :data:`DEFAULT_MAX_FINE_STD`."""
-    from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD
+    write the limits out; this keeps them equal to :data:`DEFAULT_MAX_FINE_STD` and, for the
+    4-shift grid, :data:`DENSE_MAX_FINE_STD`."""
+    from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD
 
     for command in ("match", "eval"):
         result = runner.invoke(app, [command, "--help"], terminal_width=400)
         assert result.exit_code == 0
-        assert f"{DEFAULT_MAX_FINE_STD:g}" in " ".join(result.output.split()), command
+        text = " ".join(result.output.replace("\u2502", " ").split())  # rich's panel borders wrap the text
+        assert f"{DEFAULT_MAX_FINE_STD:g}" in text, command
+        assert f"{DENSE_MAX_FINE_STD:g} suits --grid-shifts 4" in text or \
+            f"'+sharp' drops std > {DENSE_MAX_FINE_STD:g}" in text, command

@@ -20,7 +20,7 @@ from nacmosaic.errors import InputError, ModelError
 from nacmosaic.match.base import get_matcher
 from nacmosaic.match.loftr import (CoarseFeatures, LoftrOnnxMatcher, coarse_confidence_rows, dual_softmax_best,
                                    prepare_pair, select_coarse_matches, select_matches_from_features,
-                                   working_size)
+                                   shift_pair, working_size)
 from nacmosaic.models import find_manifest, read_manifest, sha256_file, write_manifest
 
 PATCH_TEMPERATURE = 0.02
@@ -378,3 +378,39 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     wanted = {tuple(p) for p in two_way.points0 if std_at[tuple(p)] <= limit}
     assert kept == wanted and 0 < len(kept) < len(two_way)
     assert sharp.info["fine_std_dropped"] == len(two_way) - len(sharp)
+
+
+def test_shift_pair_moves_both_grids_and_pads_what_it_uncovers():
+    im0, im1 = shifted_pair()
+    pair = prepare_pair(im0, im1)
+    moved = shift_pair(pair, (4, 0))
+    assert moved.tensor0.shape == pair.tensor0.shape and moved.grid == pair.grid
+    assert np.array_equal(moved.tensor0[0, 0, :, :-4], pair.tensor0[0, 0, :, 4:])
+    assert np.array_equal(moved.tensor1[0, 0, :, :-4], pair.tensor1[0, 0, :, 4:])
+    assert not moved.valid0[:, -4:].any() and not moved.valid1[:, -4:].any()
+    # 192 px wide = 24 cells; 188 px still cover 23 whole cells, the 160 px height all 20
+    assert pair.extent0 == (20, 24) and moved.extent0 == (20, 23)
+    assert shift_pair(pair, (4, 4)).extent1 == (19, 23)
+    assert shift_pair(pair, (0, 0)) is pair
+
+
+def test_grid_shifts_pool_matches_from_half_cell_shifted_grids(patch_model):
+    im0, im1 = shifted_pair()
+    mask0 = np.ones(im0.shape, bool)
+    mask0[:, :96] = False
+    runs = {n: LoftrOnnxMatcher(patch_model, grid_shifts=n).match(im0, im1, mask0=mask0) for n in (1, 2, 4)}
+    phases = {n: {tuple(p) for p in m.points0 % 8} for n, m in runs.items()}
+    assert phases == {1: {(0, 0)}, 2: {(0, 0), (4, 4)}, 4: {(0, 0), (4, 4), (4, 0), (0, 4)}}
+    one = runs[1]
+    for n, m in runs.items():
+        gt = m.points0 + np.asarray(SHIFT)  # image0 points that image1 shows, away from its edge
+        inside = (gt[:, 0] >= 16) & (gt[:, 0] < 192 - 16) & (gt[:, 1] >= 16) & (gt[:, 1] < 160 - 16)
+        assert_recovers_shift(m.subset(inside), SHIFT, tol=0.5, min_matches=n * 40)
+        assert np.all(m.points0[:, 0] >= 96)  # the mask holds on every shifted grid
+        # the unshifted grid's matches are those of the one-grid run, point for point
+        base = np.all(m.points0 % 8 == 0, axis=1)
+        assert np.array_equal(m.points0[base], one.points0) and np.array_equal(m.points1[base], one.points1)
+    assert 3.5 * len(one) <= len(runs[4]) <= 4.5 * len(one)
+    assert runs[4].info["grid_shifts"] == 4 and runs[4].info["coarse_matches"] >= len(runs[4])
+    with pytest.raises(InputError, match="must be 1, 2 or 4"):
+        LoftrOnnxMatcher(patch_model, grid_shifts=3)

@@ -21,7 +21,7 @@ import numpy as np
 from nacmosaic.atomic import atomic_output, check_output_path
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.match.base import Matches, get_matcher
-from nacmosaic.match.coherence import CoherentMatcher
+from nacmosaic.match.coherence import CoherenceConfig, CoherentMatcher
 from nacmosaic.rasters import open_raster
 
 log = logging.getLogger(__name__)
@@ -126,12 +126,13 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
                 band: int | None = None, plot: str | os.PathLike | None = None,
                 overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False,
-                max_fine_std: float | None = None, coherent: bool = True) -> Matches:
+                max_fine_std: float | None = None, coherent: bool = True, grid_shifts: int = 1) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
     ``model`` overrides the LoFTR model path; ``two_way_fine`` refines LoFTR matches both ways
     and ``max_fine_std`` drops those whose fine std exceeds it (half-window units;
-    :class:`~nacmosaic.match.loftr.LoftrPipeline`); ``coherent`` drops the matches their
+    :class:`~nacmosaic.match.loftr.LoftrPipeline`); ``grid_shifts`` (1, 2 or 4) matches LoFTR's
+    coarse grid at that many half-cell shifts; ``coherent`` drops the matches their
     neighbours do not support (:mod:`nacmosaic.match.coherence`, tolerances in working-image
     pixels). Images larger than ``max_size`` are read decimated."""
     inputs = [path0, path1]
@@ -154,9 +155,13 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
         if not _is_loftr(matcher):
             raise InputError(f"--max-fine-std applies to --matcher loftr, not {matcher!r}")
         options["max_fine_std"] = max_fine_std
+    if grid_shifts != 1:
+        if not _is_loftr(matcher):
+            raise InputError(f"--grid-shifts applies to --matcher loftr, not {matcher!r}")
+        options["grid_shifts"] = grid_shifts
     m = get_matcher(matcher, **options)  # model errors before any reading
     if coherent:
-        m = CoherentMatcher(m)
+        m = CoherentMatcher(m, CoherenceConfig().for_density(grid_shifts))
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
     try:

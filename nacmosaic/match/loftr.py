@@ -31,7 +31,10 @@ working image, (x, y) with (0, 0) the centre of the top-left pixel; the fine off
 the two displacements are averaged, each weighted by its inverse variance
 (:meth:`LoftrPipeline.fine_refine`). ``max_fine_std`` drops the matches whose fine heat map is
 flatter than that std (half-window units; the larger of the two ways' with ``symmetric_fine``).
-Points are mapped back to the full-resolution input with :meth:`Matches.scaled`.
+``grid_shifts`` 2 or 4 repeats the whole match with both images moved by half a coarse cell
+(4 px: diagonally for 2; right, down and diagonally for 4) and pools the matches, so the coarse
+grid samples the ground every 4 px (:func:`shift_pair`). Points are mapped back to the
+full-resolution input with :meth:`Matches.scaled`.
 """
 
 from __future__ import annotations
@@ -65,6 +68,10 @@ DEFAULT_WORKERS = max(1, min(2, os.cpu_count() or 1))
 #: raised RA-1 beyond 90 deg by 2-4 points for 4-7 % fewer matches; 0.8 gained 1-2 points more but
 #: cost the seen set both of its cells on target (too few matches); 1.0 gained about half as much
 DEFAULT_MAX_FINE_STD = 0.9
+#: the ``max_fine_std`` of eval's ``+dense+sharp`` (``--grid-shifts 4``), chosen the same way from
+#: 0.5-1.0 with four grid shifts: there the count no longer binds, and 0.65-0.7 put the most cells on
+#: target (seen 11 of 15 against 10 at 0.9, persp-B 6 of 6 against 4); 0.7 keeps more matches
+DENSE_MAX_FINE_STD = 0.7
 
 
 @dataclass(frozen=True)
@@ -338,6 +345,15 @@ class LoftrPipeline:
     sign with the images' roles, so the mean keeps it); a mosaic averages thousands of matches per
     pair, so ``build`` gains nothing from it (measured on the samples) and refines one way.
 
+    ``grid_shifts`` (1 by default; ``--grid-shifts``, eval's ``+dense`` = 4): match again with
+    both images moved by half a coarse cell and pool the matches. One coarse cell gives at most one
+    match, so the 8 px grid caps the count where little ground is lit in both images; the shifted
+    grids sample the same ground between the cells (the network is not shift-invariant below its
+    stride, so their matches are not copies: their points differ by 4 px and their errors are as
+    good, RA-1 47.2 % against 46.4 % on the seen ortho set beyond 90 deg). Four shifts give about
+    four times the matches for four times the time; the coherence filter's neighbour counts
+    scale with them (:meth:`~nacmosaic.match.coherence.CoherenceConfig.for_density`).
+
     ``max_fine_std`` (None by default; ``--max-fine-std``): drop every match whose fine std (sum of
     the x and y std of the fine heat map, half-window units: 1.41 for a flat 5 x 5 window, about
     0.55 for a typical match; two-way, the larger of the two) exceeds it. A flat heat map means the
@@ -354,8 +370,11 @@ class LoftrPipeline:
     chunk = DEFAULT_CHUNK  # similarity rows held at once by the numpy dual softmax
 
     def __init__(self, max_size: int, threshold: float, border_rm: int, symmetric_fine: bool = False,
-                 max_fine_std: float | None = None) -> None:
+                 max_fine_std: float | None = None, grid_shifts: int = 1) -> None:
         self.max_size = int(max_size)
+        self.grid_shifts = int(grid_shifts)
+        if self.grid_shifts not in (1, 2, 4):
+            raise InputError(f"--grid-shifts {grid_shifts} must be 1, 2 or 4")
         self.threshold = float(threshold)
         self.border_rm = int(border_rm)
         self.symmetric_fine = bool(symmetric_fine)
@@ -437,13 +456,35 @@ class LoftrPipeline:
         (x, y) with (0, 0) the centre of the top-left pixel."""
         t_start = time.perf_counter()
         pair = prepare_pair(image0, image1, mask0, mask1, self.max_size, self.coarse_stride, self.fixed_hw)
+        parts = [self._match_prepared(shift_pair(pair, s, self.coarse_stride), s) for s in self._shifts()]
+        info = {"coarse_matches": sum(p[3]["coarse_matches"] for p in parts),
+                "working_shape": tuple(pair.tensor0.shape[2:])}
+        if self.max_fine_std is not None:
+            info["fine_std_dropped"] = sum(p[3].get("fine_std_dropped", 0) for p in parts)
+        if len(parts) > 1:
+            info["grid_shifts"] = len(parts)
+        info.update(seconds=time.perf_counter() - t_start,
+                    seconds_coarse=sum(p[3]["seconds_coarse"] for p in parts))
+        matches = Matches(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                          np.concatenate([p[2] for p in parts]), info)
+        return matches.scaled(pair.scale0, pair.scale1)
+
+    def _shifts(self) -> list[tuple[int, int]]:
+        half = self.coarse_stride // 2
+        return [(0, 0), (half, half), (half, 0), (0, half)][: self.grid_shifts]
+
+    def _match_prepared(self, pair: PreparedPair, shift: tuple[int, int]):
+        """``(points0, points1, confidence, info)`` of one prepared pair whose images were cropped by
+        ``shift`` = (sx, sy) pixels at the left and top (:func:`shift_pair`): points (x, y) in the
+        unshifted working images' pixels."""
+        t_start = time.perf_counter()
         coarse, state = self._run_coarse(pair.tensor0, pair.tensor1)
-        t_coarse = time.perf_counter()
+        info = {"seconds_coarse": time.perf_counter() - t_start}
         i_ids, j_ids, mconf = self.coarse_matches(pair, coarse)
-        info = {"coarse_matches": int(len(i_ids)), "working_shape": tuple(pair.tensor0.shape[2:])}
+        info["coarse_matches"] = int(len(i_ids))
         if len(i_ids) == 0:
-            info.update(seconds=time.perf_counter() - t_start, seconds_coarse=t_coarse - t_start)
-            return Matches.empty(**info)
+            empty = np.zeros((0, 2))
+            return empty, empty, np.zeros(0), info
         offsets, fine_std = self.fine_refine(state, i_ids, j_ids)
         wc = pair.grid[1]
         p0 = cell_centres(i_ids, wc, self.coarse_stride, self.coarse_offset)
@@ -460,9 +501,34 @@ class LoftrPipeline:
             sharp = fine_std <= self.max_fine_std
             info["fine_std_dropped"] = int(np.count_nonzero(keep & ~sharp))
             keep &= sharp
-        info.update(seconds=time.perf_counter() - t_start, seconds_coarse=t_coarse - t_start)
-        matches = Matches(p0[keep], p1[keep], np.clip(mconf[keep], 0.0, 1.0), info)
-        return matches.scaled(pair.scale0, pair.scale1)
+        offset = np.asarray(shift, np.float64)
+        return p0[keep] + offset, p1[keep] + offset, np.clip(mconf[keep], 0.0, 1.0), info
+
+
+def shift_pair(pair: PreparedPair, shift: tuple[int, int], stride: int = 8) -> PreparedPair:
+    """``pair`` with both images cropped by ``shift`` = (sx, sy) pixels at the left and top and
+    zero-padded back to the same shape, so the coarse grid samples both sx px further right and sy
+    px further down (a point (x, y) of the result is (x + sx, y + sy) of ``pair``'s images; the
+    uncovered strip is padding, never matched). (0, 0) returns ``pair``."""
+    sx, sy = shift
+    if sx == 0 and sy == 0:
+        return pair
+
+    def crop(t, v):
+        t2 = np.zeros_like(t)
+        t2[..., : t.shape[2] - sy, : t.shape[3] - sx] = t[..., sy:, sx:]
+        v2 = np.zeros_like(v)
+        v2[: v.shape[0] - sy, : v.shape[1] - sx] = v[sy:, sx:]
+        return t2, v2
+
+    def extent(ext):
+        # cells still wholly inside the image once the shifted-out pixels are gone
+        return ((ext[0] * stride - sy) // stride, (ext[1] * stride - sx) // stride)
+
+    t0, v0 = crop(pair.tensor0, pair.valid0)
+    t1, v1 = crop(pair.tensor1, pair.valid1)
+    return PreparedPair(t0, t1, v0, v1, extent(pair.extent0), extent(pair.extent1), pair.scale0, pair.scale1,
+                        pair.grid)
 
 
 class LoftrOnnxMatcher(LoftrPipeline):
@@ -478,7 +544,7 @@ class LoftrOnnxMatcher(LoftrPipeline):
     def __init__(self, model_path: str | os.PathLike | None = None, max_size: int = 1024,
                  threshold: float | None = None, providers: list[str] | None = None,
                  border_rm: int | None = None, symmetric_fine: bool = False,
-                 max_fine_std: float | None = None) -> None:
+                 max_fine_std: float | None = None, grid_shifts: int = 1) -> None:
         import onnxruntime as ort
 
         self.manifest: ModelManifest = read_manifest(find_manifest(model_path))
@@ -487,7 +553,8 @@ class LoftrOnnxMatcher(LoftrPipeline):
         self.coarse_stride, self.fine_stride = m.coarse_stride, m.fine_stride
         self.fine_window, self.coarse_offset = m.fine_window, m.coarse_offset
         super().__init__(max_size, m.threshold if threshold is None else threshold,
-                         m.border_rm if border_rm is None else border_rm, symmetric_fine, max_fine_std)
+                         m.border_rm if border_rm is None else border_rm, symmetric_fine, max_fine_std,
+                         grid_shifts)
         providers = list(providers) if providers else ["CPUExecutionProvider"]
         self._coarse = self._session(ort, m.coarse, providers)
         self._fine = self._session(ort, m.fine, providers)
@@ -554,5 +621,6 @@ class LoftrOnnxMatcher(LoftrPipeline):
 
 @register_matcher("loftr")
 def _make_loftr(**options) -> LoftrOnnxMatcher:
-    allowed = ("model_path", "max_size", "threshold", "providers", "border_rm", "symmetric_fine", "max_fine_std")
+    allowed = ("model_path", "max_size", "threshold", "providers", "border_rm", "symmetric_fine", "max_fine_std",
+               "grid_shifts")
     return LoftrOnnxMatcher(**{k: v for k, v in options.items() if k in allowed and v is not None})
