@@ -377,3 +377,30 @@ def test_coherent_suffix_wraps_any_matcher_and_keys_its_own_results():
     assert matcher_fingerprint("sift+coherent") != matcher_fingerprint("sift")
     with pytest.raises(InputError, match="applies to LoFTR"):
         make_matcher("sift+2way+coherent")
+
+
+def test_dense_spec_shifts_the_grid_and_scales_the_coherence_filter(tiny_dataset, tmp_path):
+    import torch
+
+    from nacmosaic.match.coherence import CoherenceConfig
+    from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD
+    from training.checkpoint import save_checkpoint
+    from training.evaluate import DENSE_GRID_SHIFTS, matcher_fingerprint, matcher_label
+    from training.model import build_model
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, build_model("tiny").eval())
+    dense, note = make_matcher(f"ckpt:{ckpt}+coherent+dense")
+    assert dense.inner.grid_shifts == DENSE_GRID_SHIFTS == 4 and "4 half-cell shifts" in note
+    assert dense.config == CoherenceConfig().for_density(4)
+    assert make_matcher(f"ckpt:{ckpt}+coherent")[0].config == CoherenceConfig()
+    # +sharp takes the limit chosen for the grid it runs on
+    assert make_matcher(f"ckpt:{ckpt}+dense+sharp")[0].max_fine_std == DENSE_MAX_FINE_STD
+    assert make_matcher(f"ckpt:{ckpt}+sharp")[0].max_fine_std == DEFAULT_MAX_FINE_STD != DENSE_MAX_FINE_STD
+    assert matcher_label(f"ckpt:{ckpt}+coherent+2way+dense") == "ckpt:tiny+dense+2way+coherent"
+    prints = {matcher_fingerprint(f"ckpt:{ckpt}{s}") for s in ("+coherent", "+dense+coherent", "+dense",
+                                                               "+sharp", "+dense+sharp")}
+    assert len(prints) == 5
+    with pytest.raises(InputError, match=r"\+dense applies to LoFTR"):
+        make_matcher("sift+dense")

@@ -64,7 +64,7 @@ import torch
 from nacmosaic.atomic import atomic_output
 from nacmosaic.errors import InputError, OutputError
 from nacmosaic.match.base import Matcher, Matches, get_matcher
-from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, CoarseFeatures, LoftrPipeline
+from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD, CoarseFeatures, LoftrPipeline
 from nacmosaic.progress import track
 
 log = logging.getLogger(__name__)
@@ -160,15 +160,27 @@ class TorchLoftrMatcher(LoftrPipeline):
 #: suffix of a LoFTR matcher spec that turns on two-way fine refinement (``loftr+2way``)
 TWO_WAY_SUFFIX = "+2way"
 #: suffix of a LoFTR matcher spec that drops the matches whose fine std exceeds
-#: :data:`~nacmosaic.match.loftr.DEFAULT_MAX_FINE_STD` (``loftr+2way+sharp``)
+#: :data:`~nacmosaic.match.loftr.DEFAULT_MAX_FINE_STD` (``loftr+2way+sharp``;
+#: :data:`~nacmosaic.match.loftr.DENSE_MAX_FINE_STD` with ``+dense``)
 SHARP_SUFFIX = "+sharp"
 #: suffix of any matcher spec that passes its matches through the motion-coherence filter
 #: (:mod:`nacmosaic.match.coherence`; ``loftr+coherent``, ``loftr+2way+sharp+coherent``)
 COHERENT_SUFFIX = "+coherent"
+#: suffix of a LoFTR matcher spec that matches on the coarse grid at all four half-cell shifts
+#: (``loftr+dense``: ``grid_shifts`` :data:`DENSE_GRID_SHIFTS` of
+#: :class:`~nacmosaic.match.loftr.LoftrPipeline`)
+DENSE_SUFFIX = "+dense"
+DENSE_GRID_SHIFTS = 4
 #: the suffixes in canonical order (the order their steps run in)
-SUFFIXES = (TWO_WAY_SUFFIX, SHARP_SUFFIX, COHERENT_SUFFIX)
+SUFFIXES = (DENSE_SUFFIX, TWO_WAY_SUFFIX, SHARP_SUFFIX, COHERENT_SUFFIX)
 #: the suffixes that only LoFTR matchers take
-LOFTR_SUFFIXES = (TWO_WAY_SUFFIX, SHARP_SUFFIX)
+LOFTR_SUFFIXES = (DENSE_SUFFIX, TWO_WAY_SUFFIX, SHARP_SUFFIX)
+
+
+def _std_limit(suffixes) -> float:
+    """The fine-std limit ``+sharp`` applies: each grid's own choice (the denser grid affords a
+    stricter one)."""
+    return DENSE_MAX_FINE_STD if DENSE_SUFFIX in suffixes else DEFAULT_MAX_FINE_STD
 
 
 def split_spec(spec: str) -> tuple[str, frozenset[str]]:
@@ -200,12 +212,13 @@ def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher 
     without a bundled model) gives ``(None, why)``."""
     base, suffixes = split_spec(spec)
     if COHERENT_SUFFIX in suffixes:
-        from nacmosaic.match.coherence import CoherentMatcher
+        from nacmosaic.match.coherence import CoherenceConfig, CoherentMatcher
 
         matcher, note = make_matcher(base + "".join(x for x in LOFTR_SUFFIXES if x in suffixes), config)
         if matcher is None:
             return None, note
-        return CoherentMatcher(matcher), f"{note}, motion-coherence filter"
+        density = getattr(matcher, "grid_shifts", 1)
+        return CoherentMatcher(matcher, CoherenceConfig().for_density(density)), f"{note}, motion-coherence filter"
     if suffixes:
         if not (base == "loftr" or base.startswith(("onnx:", "ckpt:"))):
             raise InputError(f"--matcher {spec}: {' and '.join(x for x in SUFFIXES if x in suffixes)} "
@@ -213,12 +226,15 @@ def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher 
         matcher, note = make_matcher(base, config)
         if matcher is None:
             return None, note
+        if DENSE_SUFFIX in suffixes:
+            matcher.grid_shifts = DENSE_GRID_SHIFTS
+            note = f"{note}, coarse grid at {DENSE_GRID_SHIFTS} half-cell shifts"
         if TWO_WAY_SUFFIX in suffixes:
             matcher.symmetric_fine = True
             note = f"{note}, two-way fine refinement"
         if SHARP_SUFFIX in suffixes:
-            matcher.max_fine_std = DEFAULT_MAX_FINE_STD
-            note = f"{note}, fine std <= {DEFAULT_MAX_FINE_STD}"
+            matcher.max_fine_std = _std_limit(suffixes)
+            note = f"{note}, fine std <= {matcher.max_fine_std}"
         return matcher, note
     if spec == "lightglue":
         from training.baselines import INSTALL_HINT, DiskLightGlueMatcher, lightglue_available
@@ -407,20 +423,23 @@ def matcher_fingerprint(spec: str) -> str:
     """What a matcher's results depend on besides the eval settings, for :class:`ResultsJournal`:
     the sha256 of its weights file (the bundled model's manifest, which holds its graphs' sha256;
     the ``onnx:`` / ``ckpt:`` file) or its library versions (``sift``, ``lightglue``), and the
-    settings of each suffix's step (two-way combination, std limit, coherence filter)."""
+    settings of each suffix's step (grid shifts, two-way combination, std limit, coherence filter)."""
     from importlib.metadata import PackageNotFoundError, version
 
     base, suffixes = split_spec(spec)
     if suffixes:
         parts = [matcher_fingerprint(base)]
+        density = DENSE_GRID_SHIFTS if DENSE_SUFFIX in suffixes else 1
+        if DENSE_SUFFIX in suffixes:
+            parts.append(f"coarse grid at {DENSE_GRID_SHIFTS} half-cell shifts")
         if TWO_WAY_SUFFIX in suffixes:
             parts.append(f"two-way fine {TWO_WAY_COMBINATION}")
         if SHARP_SUFFIX in suffixes:
-            parts.append(f"max fine std {DEFAULT_MAX_FINE_STD}")
+            parts.append(f"max fine std {_std_limit(suffixes)}")
         if COHERENT_SUFFIX in suffixes:
             from nacmosaic.match.coherence import CoherenceConfig
 
-            parts.append(f"coherence {asdict(CoherenceConfig())}")
+            parts.append(f"coherence {asdict(CoherenceConfig().for_density(density))}")
         return "; ".join(parts)
     from nacmosaic.models import BUNDLED_MANIFEST, MODELS_DIR, sha256_file
 
