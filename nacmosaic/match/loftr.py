@@ -32,7 +32,7 @@ the two displacements are averaged, each weighted by its inverse variance
 (:meth:`LoftrPipeline.fine_refine`). ``max_fine_std`` drops the matches whose fine heat map is
 flatter than that std (half-window units; the larger of the two ways' with ``symmetric_fine``).
 ``grid_shifts`` 2 or 4 repeats the whole match with both images moved by half a coarse cell
-(4 px: diagonally for 2; right, down and diagonally for 4) and pools the matches, so the coarse
+(4 px: diagonally for 2; right, down and diagonally for 4) and pools the matches; at 4 the coarse
 grid samples the ground every 4 px (:func:`shift_pair`). Points are mapped back to the
 full-resolution input with :meth:`Matches.scaled`.
 """
