@@ -385,6 +385,7 @@ def test_dense_spec_shifts_the_grid_and_scales_the_coherence_filter(tiny_dataset
     from nacmosaic.match.coherence import CoherenceConfig
     from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD
     from training.checkpoint import save_checkpoint
+    from synth.dataset import load_dataset
     from training.evaluate import DENSE_GRID_SHIFTS, matcher_fingerprint, matcher_label
     from training.model import build_model
 
@@ -399,6 +400,12 @@ def test_dense_spec_shifts_the_grid_and_scales_the_coherence_filter(tiny_dataset
     assert make_matcher(f"ckpt:{ckpt}+dense+sharp")[0].max_fine_std == DENSE_MAX_FINE_STD
     assert make_matcher(f"ckpt:{ckpt}+sharp")[0].max_fine_std == DEFAULT_MAX_FINE_STD != DENSE_MAX_FINE_STD
     assert matcher_label(f"ckpt:{ckpt}+coherent+2way+dense") == "ckpt:tiny+dense+2way+coherent"
+    # the torch matcher pools the shifted grids too: image0 points at all four phases of the 8 px grid
+    sample = load_dataset(tiny_dataset)[0]
+    raw = make_matcher(f"ckpt:{ckpt}+dense")[0]
+    raw.threshold = 0.0
+    m = raw.match(sample.image0, sample.image1)
+    assert {tuple(p) for p in np.unique(m.points0 % 8, axis=0)} == {(0, 0), (4, 0), (0, 4), (4, 4)}
     prints = {matcher_fingerprint(f"ckpt:{ckpt}{s}") for s in ("+coherent", "+dense+coherent", "+dense",
                                                                "+sharp", "+dense+sharp")}
     assert len(prints) == 5
