@@ -72,6 +72,11 @@ def test_filter_and_wrapper_count_what_they_drop():
 
     wrapped = CoherentMatcher(Fixed())
     assert wrapped.name == "fixed+coherent" and len(wrapped.match(None, None)) == 64
+    # the wrapper's default settings follow the inner matcher's density; given ones are kept
+    assert wrapped.config == CoherenceConfig()
+    Fixed.grid_shifts = 4
+    assert CoherentMatcher(Fixed()).config == CoherenceConfig().for_density(4)
+    assert CoherentMatcher(Fixed(), CoherenceConfig(neighbours=10, min_support=5)).config.neighbours == 10
 
 
 @pytest.mark.parametrize("config", [CoherenceConfig(min_support=17), CoherenceConfig(min_support=0),

@@ -212,13 +212,12 @@ def make_matcher(spec: str, config: EvalConfig = EvalConfig()) -> tuple[Matcher 
     without a bundled model) gives ``(None, why)``."""
     base, suffixes = split_spec(spec)
     if COHERENT_SUFFIX in suffixes:
-        from nacmosaic.match.coherence import CoherenceConfig, CoherentMatcher
+        from nacmosaic.match.coherence import CoherentMatcher
 
         matcher, note = make_matcher(base + "".join(x for x in LOFTR_SUFFIXES if x in suffixes), config)
         if matcher is None:
             return None, note
-        density = getattr(matcher, "grid_shifts", 1)
-        return CoherentMatcher(matcher, CoherenceConfig().for_density(density)), f"{note}, motion-coherence filter"
+        return CoherentMatcher(matcher), f"{note}, motion-coherence filter"
     if suffixes:
         if not (base == "loftr" or base.startswith(("onnx:", "ckpt:"))):
             raise InputError(f"--matcher {spec}: {' and '.join(x for x in SUFFIXES if x in suffixes)} "

@@ -104,9 +104,12 @@ def filter_coherent(matches: Matches, config: CoherenceConfig = CoherenceConfig(
 
 
 class CoherentMatcher:
-    """A matcher followed by :func:`filter_coherent`."""
+    """A matcher followed by :func:`filter_coherent`. ``config`` None: the default settings for the
+    inner matcher's density (its ``grid_shifts``, 1 if it has none; :meth:`CoherenceConfig.for_density`)."""
 
-    def __init__(self, inner: Matcher, config: CoherenceConfig = CoherenceConfig()):
+    def __init__(self, inner: Matcher, config: CoherenceConfig | None = None):
+        if config is None:
+            config = CoherenceConfig().for_density(getattr(inner, "grid_shifts", 1))
         config.validate()
         self.inner, self.config = inner, config
         self.name = f"{getattr(inner, 'name', 'matcher')}+coherent"

@@ -21,7 +21,7 @@ import numpy as np
 from nacmosaic.atomic import atomic_output, check_output_path
 from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.match.base import Matches, get_matcher
-from nacmosaic.match.coherence import CoherenceConfig, CoherentMatcher
+from nacmosaic.match.coherence import CoherentMatcher
 from nacmosaic.rasters import open_raster
 
 log = logging.getLogger(__name__)
@@ -161,7 +161,7 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
         options["grid_shifts"] = grid_shifts
     m = get_matcher(matcher, **options)  # model errors before any reading
     if coherent:
-        m = CoherentMatcher(m, CoherenceConfig().for_density(grid_shifts))
+        m = CoherentMatcher(m)  # its neighbour counts follow the matcher's grid shifts
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
     try:
