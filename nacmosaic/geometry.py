@@ -279,7 +279,7 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
         if shift > max_shift_px:
             result.accepted, result.reason = False, f"shift {shift:.0f} px exceeds the search margin"
     if len(pi) > config.max_points:
-        keep = _spread(pi, config.max_points)
+        keep = spread_points(pi, config.max_points)
         result.points_i, result.points_j = pi[keep], pj[keep]
     return result
 
@@ -333,7 +333,7 @@ def _refine(frame_i, frame_j, grid, hc, anchors, matcher, config, box):
     size = config.refine_size
     # No more windows than it takes to tile the overlap once.
     n_windows = min(config.refine_windows, max(1, int(math.ceil((col1 - col0) * (row1 - row0) / size ** 2))))
-    centres = anchors[_spread(anchors, n_windows)] if len(anchors) else np.zeros((0, 2))
+    centres = anchors[spread_points(anchors, n_windows)] if len(anchors) else np.zeros((0, 2))
     out_i, out_j = [], []
     for cx, cy in centres:
         x0 = int(np.clip(round(cx - size / 2), col0, max(col1 - size, col0)))
@@ -360,7 +360,7 @@ def _refine(frame_i, frame_j, grid, hc, anchors, matcher, config, box):
     return np.concatenate(out_i), np.concatenate(out_j)
 
 
-def _spread(points: np.ndarray, n: int) -> np.ndarray:
+def spread_points(points: np.ndarray, n: int) -> np.ndarray:
     """Indices of up to ``n`` points spread over their extent (greedy farthest-point sampling)."""
     pts = np.asarray(points, np.float64)
     if len(pts) <= n:

@@ -125,7 +125,7 @@ def test_lit_shared_cells_counts_cells_lit_in_both_images():
     assert lit_shared_cells(_ortho_sample(~lit, lit, (0, 0))) == 0
 
 
-def test_registration_error_compares_the_fitted_homography_with_the_truth():
+def test_registration_error_places_image1_as_build_would():
     from training.evaluate import registration_error
 
     sample = _ortho_sample(np.zeros((H, W), bool), np.zeros((H, W), bool), (5, -3))
@@ -133,14 +133,34 @@ def test_registration_error_compares_the_fitted_homography_with_the_truth():
     p0 = np.stack([xs.ravel(), ys.ravel()], 1)
     truth = p0 + [5.0, -3.0]
     assert registration_error(sample, Matches(p0, truth, np.ones(len(p0)))) < 1e-6
-    # a constant 0.7 px bias moves the homography, hence every grid point, by 0.7 px
+    # a constant 0.7 px bias moves the placement, hence every grid point, by 0.7 px
     assert registration_error(sample, Matches(p0, truth + [0.7, 0.0], np.ones(len(p0)))) == pytest.approx(0.7, abs=1e-3)
     # a quarter of the matches wrong by 20 px: the robust fit ignores them
     bad = truth.copy()
     bad[::4] += 20.0
     assert registration_error(sample, Matches(p0, bad, np.ones(len(p0)))) < 1e-3
+    # build rejects a pair with fewer than 25 inliers, however well they fit
+    assert registration_error(sample, Matches(p0[:24], truth[:24], np.ones(24))) == np.inf
     assert registration_error(sample, Matches(p0[:3], truth[:3], np.ones(3))) == np.inf
     assert registration_error(sample, Matches.empty()) == np.inf
+
+
+def test_registration_error_does_not_tilt_a_frame_on_a_small_patch_of_matches():
+    from nacmosaic.geometry import apply, estimate
+    from training.evaluate import REGISTRATION_GRID, registration_error
+
+    # 60 matches bunched in a 10 x 10 px patch, each off by up to 0.3 px: a free homography fitted
+    # to them extrapolates to pixels of error at the far corners; build's placement does not
+    rng = np.random.default_rng(3)
+    sample = _ortho_sample(np.zeros((H, W), bool), np.zeros((H, W), bool), (2, 1))
+    p0 = rng.uniform(5, 15, (60, 2))
+    p1 = p0 + [2.0, 1.0] + rng.uniform(-0.3, 0.3, (60, 2))
+    h, _ = estimate(p0, p1, "homography", threshold=1.0)
+    xs, ys = np.meshgrid(np.linspace(0, W - 1, REGISTRATION_GRID), np.linspace(0, H - 1, REGISTRATION_GRID))
+    grid = np.stack([xs.ravel(), ys.ravel()], 1)
+    free_rms = np.sqrt(np.mean(np.sum((apply(h, grid) - (grid + [2.0, 1.0])) ** 2, 1)))
+    assert free_rms > 1.0
+    assert registration_error(sample, Matches(p0, p1, np.ones(60))) < 0.3
 
 
 def test_registered_share_counts_failed_fits_and_skips_unmeasured_pairs():
@@ -362,6 +382,25 @@ def test_resume_reuses_the_pairs_an_interrupted_eval_finished(tiny_dataset, tmp_
     (old / "cells.csv").write_text("set,matcher\n")
     with pytest.raises(OutputError, match="nothing to resume"):
         evaluate([tiny_dataset], ["interrupted"], old, resume=True)
+
+
+def test_journal_reuses_ortho_lines_only_under_the_same_placement(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from training import evaluate as ev
+
+    pair = ev.PairResult("s", "m", 0, 90.0, 1.0, 10, 5, 8, 0.5, 0.1, 40, 0.3)
+    journal = ev.ResultsJournal(tmp_path / "results.jsonl", EvalConfig())
+    for kind in ("ortho", "perspective"):
+        journal.record(tmp_path / kind, "fp", replace(pair, set=kind), [], kind)
+    again = ev.ResultsJournal(tmp_path / "results.jsonl", EvalConfig())
+    assert 0 in again.earlier(tmp_path / "ortho", "ortho", "m", "fp", "ortho")
+    # another way of placing a frame: ortho pairs are matched again, perspective pairs (never
+    # registered) keep their lines
+    monkeypatch.setattr(ev, "registration_method", lambda: "another placement")
+    later = ev.ResultsJournal(tmp_path / "results.jsonl", EvalConfig())
+    assert later.earlier(tmp_path / "ortho", "ortho", "m", "fp", "ortho") == {}
+    assert 0 in later.earlier(tmp_path / "perspective", "perspective", "m", "fp", "perspective")
 
 
 def test_coherent_suffix_wraps_any_matcher_and_keys_its_own_results():

@@ -15,14 +15,14 @@ are multiples of the bin width). Per cell and matcher:
   ground-truth image is inside image1 and sunlit there (raw shadow masks): how much lit ground
   the pair shares, in units of LoFTR's coarse grid. Where it is small the pair is nearly all
   shadow in one image (a 0 deg sun): a matcher can only be right there by context, never by texture.
-- ``reg1``, ``reg5``: percent of the cell's pairs *registered* within 1 px / 5 px: a homography
-  fitted to the pair's matches as ``nacmosaic build`` fits one (MAGSAC++, 1 px inlier threshold)
-  is compared with the ground truth on a grid of image0 points (:func:`registration_error`); a
-  pair with too few matches or no consensus counts as not registered. RA-k says how many matches
-  are right; this says whether they are enough to place the frame, which is what a mosaic
-  needs. Ortho sets only (NaN for perspective pairs): a map-projected frame pair differs by a
-  homography, a perspective pair over relief does not, and which plane MAGSAC++ picks there says
-  nothing about the matcher.
+- ``reg1``, ``reg5``: percent of the cell's pairs *registered* within 1 px / 5 px: image1 is
+  placed from the pair's matches as ``nacmosaic build`` places a frame (MAGSAC++ homography,
+  build's acceptance, then its regularised adjustment with image0 fixed) and compared with the
+  ground truth on a grid of image0 points (:func:`registration_error`); a pair build would reject
+  counts as not registered. RA-k says how many matches are right; this says whether they are
+  enough to place the frame, which is what a mosaic needs. Ortho sets only (NaN for perspective
+  pairs): a map-projected frame pair differs by a plane transform, a perspective pair over relief
+  does not, and which plane a fit picks there says nothing about the matcher.
 
 The report folder holds ``cells.csv`` (one row per set, matcher and cell), ``pairs.csv`` (one row
 per pair and matcher), ``summary.json`` (headline numbers and notes on skipped matchers),
@@ -266,38 +266,66 @@ def reprojection_errors(sample, matches: Matches) -> np.ndarray:
     return err
 
 
-#: image0 points per side of the grid :func:`registration_error` compares the two homographies on
+#: image0 points per side of the grid on which :func:`registration_error` compares the placement with the truth
 REGISTRATION_GRID = 9
 
 
-def registration_error(sample, matches: Matches, threshold_px: float | None = None) -> float:
+def registration_method() -> str:
+    """How :func:`registration_error` places a frame, for the results journal: build's pair
+    settings and its adjustment's regularisation, so results of another placement are not reused."""
+    import inspect
+
+    from nacmosaic.adjust import adjust
+    from nacmosaic.geometry import RegistrationConfig
+
+    c = RegistrationConfig()
+    reg = inspect.signature(adjust).parameters["regularization"].default
+    return (f"build placement: {c.model} at {c.threshold} px, at least {c.min_inliers} inliers, "
+            f"{c.max_points} spread, adjustment regularization {reg}")
+
+
+def registration_error(sample, matches: Matches, config=None) -> float:
     """RMS distance (px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side, pixel
     centres from 0 to W - 1 and H - 1, those with ground truth) between their ground-truth image
-    and their image under the homography a robust fit (MAGSAC++ with inlier threshold
-    ``threshold_px``, default ``nacmosaic build``'s) finds in ``matches``. ``inf`` when the matches
-    give no homography or fewer than 4 grid points have ground truth; NaN for a perspective pair,
-    whose relief no homography describes (which plane MAGSAC++ picks there says nothing about the
-    matcher)."""
-    from nacmosaic.geometry import RegistrationConfig, apply, estimate
+    in image1 and where ``nacmosaic build`` would place image1 from these matches alone, as it
+    places a frame: a robust fit of its model (``config``, default :class:`RegistrationConfig`:
+    MAGSAC++ homography, 1 px inlier threshold), the pair rejected as build rejects one (fewer
+    than ``min_inliers`` inliers), at most ``max_points`` inliers spread over their extent, then
+    the global adjustment with image0 fixed (:func:`nacmosaic.adjust.adjust`, which pulls
+    rotation, scale and perspective towards identity because map-projected frames are off mainly
+    by shifts; so matches bunched in a small lit patch do not tilt the whole frame, as a free
+    homography fitted to them does). The error is measured in image0 pixels. ``inf`` when the pair would be rejected or fewer than 4 grid points have ground
+    truth; NaN for a perspective pair, whose relief no plane transform describes (which plane the
+    fit picks there says nothing about the matcher)."""
+    from nacmosaic.adjust import Constraint, adjust
+    from nacmosaic.geometry import RegistrationConfig, apply, estimate, spread_points
 
     if sample.kind != "ortho":
         return float("nan")
-    if threshold_px is None:
-        threshold_px = RegistrationConfig().threshold
+    config = config or RegistrationConfig()
     if len(matches) < 4:
         return float("inf")
-    h_est, _ = estimate(matches.points0, matches.points1, "homography", threshold=threshold_px)
-    if h_est is None:
+    p0 = np.asarray(matches.points0, np.float64)
+    p1 = np.asarray(matches.points1, np.float64)
+    h_pair, inliers = estimate(p0, p1, config.model, threshold=config.threshold)
+    if h_pair is None or inliers.sum() < config.min_inliers:
         return float("inf")
+    p0, p1 = p0[inliers], p1[inliers]
+    keep = spread_points(p0, config.max_points)
     rows, cols = np.asarray(sample.image0).shape[:2]
+    # as build normalises a frame: about its centre, by half its longer side
+    centre = np.array([[(cols - 1) / 2, (rows - 1) / 2]] * 2)
+    scale = np.full(2, max(cols, rows) / 2)
+    placed = adjust(2, [Constraint(0, 1, p0[keep], p1[keep])], config.model, {0: np.eye(3)}, centre, scale)
+    h1 = placed.transforms[1]  # image1 pixel -> where image0 sees that ground
     xs, ys = np.meshgrid(np.linspace(0, cols - 1, REGISTRATION_GRID), np.linspace(0, rows - 1, REGISTRATION_GRID))
     grid = np.stack([xs.ravel(), ys.ravel()], axis=1)
     xy1, valid = sample.map_points(grid)
     xy1 = np.asarray(xy1, np.float64)
     valid = np.asarray(valid, bool) & np.all(np.isfinite(xy1), axis=1)
-    if valid.sum() < 4:
+    if valid.sum() < 4 or h1 is None:
         return float("inf")
-    d = apply(h_est, grid[valid]) - xy1[valid]
+    d = apply(h1, xy1[valid]) - grid[valid]
     rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
     return rms if np.isfinite(rms) else float("inf")
 
@@ -474,10 +502,10 @@ class ResultsJournal:
         self._earlier_records: list[dict] | None = None
 
     def earlier(self, data: Path, set_name: str, label: str,
-                fingerprint: str) -> dict[int, tuple[PairResult, list[SweepPoint]]]:
-        """Results of an earlier run for this dataset, matcher and settings, by pair index. Lines
-        that do not parse (a run killed mid-write) or do not fit are ignored; the last line of a
-        pair wins."""
+                fingerprint: str, kind: str) -> dict[int, tuple[PairResult, list[SweepPoint]]]:
+        """Results of an earlier run for this dataset (of ``kind``), matcher and settings, by pair
+        index. Lines that do not parse (a run killed mid-write) or do not fit are ignored; the last
+        line of a pair wins."""
         found = {}
         if self._earlier_records is None:
             # read and parse once: what this run appends belongs to other (set, matcher) keys
@@ -490,7 +518,7 @@ class ResultsJournal:
         for rec in self._earlier_records:
             try:
                 if (rec["data"], rec["set"], rec["matcher"], rec["fingerprint"], rec["settings"]) != (
-                        str(data.resolve()), set_name, label, fingerprint, self.settings):
+                        str(data.resolve()), set_name, label, fingerprint, self.settings_for(kind)):
                     continue
                 pair = PairResult(**rec["pair"])
                 points = [SweepPoint(set_name, label, pair.index, pair.az_diff, pair.el_diff, float(f), int(k),
@@ -500,7 +528,15 @@ class ResultsJournal:
             found[pair.index] = (pair, points)
         return found
 
-    def record(self, data: Path, fingerprint: str, pair: PairResult, points: Sequence[SweepPoint]) -> None:
+    def settings_for(self, kind: str) -> dict:
+        """The per-pair settings a ``kind`` dataset's lines carry: ortho lines also name how
+        :func:`registration_error` places a frame (perspective pairs are not registered)."""
+        if kind != "ortho":
+            return self.settings
+        return {**self.settings, "registration": registration_method()}
+
+    def record(self, data: Path, fingerprint: str, pair: PairResult, points: Sequence[SweepPoint],
+               kind: str) -> None:
         """Append one pair's results."""
         if not self._line_ended:
             # a run killed mid-write leaves a cut line: end it, so the next line parses on its own
@@ -513,13 +549,13 @@ class ResultsJournal:
                         fh.write("\n")
             self._line_ended = True
         with open(self.path, "a") as fh:
-            fh.write(self._line(data, pair.set, pair.matcher, fingerprint, pair, points))
+            fh.write(self._line(data, pair.set, pair.matcher, fingerprint, pair, points, kind))
             fh.flush()
 
     def _line(self, data: Path, set_name: str, label: str, fingerprint: str, pair: PairResult,
-              points: Sequence[SweepPoint]) -> str:
+              points: Sequence[SweepPoint], kind: str) -> str:
         rec = {"data": str(data.resolve()), "set": set_name, "matcher": label, "fingerprint": fingerprint,
-               "settings": self.settings, "pair": asdict(pair),
+               "settings": self.settings_for(kind), "pair": asdict(pair),
                "sweep": [[p.min_confidence, p.matches, p.correct1, p.correct5] for p in points]}
         return json.dumps(rec) + "\n"
 
@@ -571,7 +607,7 @@ def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float,
 
 
 def _percent_registered(results: Sequence[PairResult], threshold_px: float) -> float:
-    # NaN (not measured: perspective pairs) stays NaN; inf (no homography) counts as not registered
+    # NaN (not measured: perspective pairs) stays NaN; inf (build would not place it) counts as not registered
     errors = np.array([r.registration_error for r in results], np.float64)
     errors = errors[~np.isnan(errors)]
     return 100.0 * float(np.mean(errors < threshold_px)) if len(errors) else float("nan")
@@ -871,9 +907,10 @@ def evaluate(data: Sequence[str | os.PathLike], matchers: Sequence[str], out: st
     points: list[SweepPoint] = []
     for (set_name, ds), folder in zip(datasets.items(), data):
         for label, matcher, fingerprint in built:
-            done = journal.earlier(folder, set_name, label, fingerprint) if resume else {}
+            done = journal.earlier(folder, set_name, label, fingerprint, ds.kind) if resume else {}
             pairs.extend(evaluate_matcher(ds, set_name, label, matcher, config, points, done,
-                                          lambda pair, pts, f=fingerprint, d=folder: journal.record(d, f, pair, pts)))
+                                          lambda pair, pts, f=fingerprint, d=folder, k=ds.kind:
+                                          journal.record(d, f, pair, pts, k)))
     cells = aggregate(pairs, config.az_bin_deg, config.el_bin_deg, config.thresholds_px)
     head = headline(cells)
     sweep = sweep_table(points, config.az_bin_deg, config.el_bin_deg)
