@@ -379,7 +379,7 @@ def _pair_key(fi: Frame, fj: Frame, window, grid: MosaicGrid, matcher_name: str,
 def _save_pair(workdir: Path, key: str, r: PairResult) -> None:
     meta = dict(accepted=r.accepted, reason=r.reason, matches=r.matches, inliers=r.inliers,
                 rms=None if not math.isfinite(r.rms) else r.rms, means=r.means, decimation=r.decimation,
-                window=list(r.window))
+                window=list(r.window), grid_shifts=r.grid_shifts, short_of_inliers=r.short_of_inliers)
     pairs_dir = workdir / "pairs"
     pairs_dir.mkdir(parents=True, exist_ok=True)
     with atomic_output(pairs_dir / f"{key}.npz") as tmp:
@@ -398,7 +398,7 @@ def _load_pair(workdir: Path, key: str, i: int, j: int) -> PairResult | None:
                               float("nan") if meta["rms"] is None else float(meta["rms"]),
                               z["h"] if bool(z["has_h"]) else None, z["points_i"], z["points_j"],
                               None if meta["means"] is None else tuple(meta["means"]), float(meta["decimation"]),
-                              tuple(meta["window"]))
+                              tuple(meta["window"]), int(meta["grid_shifts"]), bool(meta["short_of_inliers"]))
     except (OSError, ValueError, KeyError):
         log.debug("ignoring unreadable cache file %s", path)
         return None
@@ -464,7 +464,8 @@ def _report(inputs, output, config, frames, stats, grid, out_grid, offset, resul
         pair_rows.append(dict(frames=[frames[r.i].name, frames[r.j].name], accepted=r.accepted, reason=r.reason,
                               matches=r.matches, inliers=r.inliers, rms_px=r.rms,
                               rms_after_adjustment_px=solution.pair_rms.get((r.i, r.j)),
-                              sun_azimuth_difference_deg=daz, matcher=matcher_name, working_decimation=r.decimation))
+                              sun_azimuth_difference_deg=daz, matcher=matcher_name, working_decimation=r.decimation,
+                              grid_shifts=r.grid_shifts))
     return dict(
         output=str(output), inputs=[str(p) for p in inputs],
         reference=None if ref_index is None else str(frames[ref_index].path),

@@ -34,6 +34,10 @@ def register(app: typer.Typer) -> None:
         min_inliers: int = typer.Option(25, "--min-inliers", help="Reject pairs with fewer inliers."),
         refine_passes: int = typer.Option(2, "--refine-passes", help="Rounds of full-resolution matching per "
                                           "pair, each after warping by the last fit (1 = faster, less precise)."),
+        dense_retry: bool = typer.Option(True, "--dense-retry/--no-dense-retry", help="Match a pair short of "
+                                         "inliers again with the learned matcher on its coarse grid at 4 half-cell "
+                                         "shifts, two-way, filtered (as match --grid-shifts 4 --two-way-fine "
+                                         "--max-fine-std 0.7)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
     ) -> None:
         """Register frames across sun angles and write a seamless georeferenced mosaic (COG), with
@@ -54,7 +58,8 @@ def register(app: typer.Typer) -> None:
             require_connected=require_connected, tone=tone, sun_csv=sun, matches_dir=matches_dir,
             overwrite=overwrite,
             registration=replace(RegistrationConfig(), model=model, working_size=working_size,
-                                 min_inliers=min_inliers, refine_passes=refine_passes),
+                                 min_inliers=min_inliers, refine_passes=refine_passes,
+                                 dense_retry=dense_retry),
             compose=replace(ComposeConfig(), blend=blend, tile=tile),
         )
         report = build_mosaic(frames, output, config)

@@ -171,7 +171,11 @@ class RegistrationConfig:
     refine the coarse transform; ``refine_passes``: rounds of full-resolution matching (the first
     is the refinement by the coarse fit, or the coarse match itself when the overlap was matched at
     full resolution), each later round with frame j warped by the latest fit. ``min_inliers`` and
-    ``max_rms`` reject weak pairs.
+    ``max_rms`` reject weak pairs. ``dense_retry``: a pair rejected for too few inliers is
+    registered again with the learned matcher's dense variant (its coarse grid at 4 half-cell
+    shifts, two-way, flat matches dropped, then the coherence filter; matchers without a coarse
+    grid are not retried): on a dark overlap a coarse cell gives at most one match, so the 8 px
+    grid's count is capped by the ground both frames see lit.
     """
 
     model: str = "homography"
@@ -186,6 +190,7 @@ class RegistrationConfig:
     min_valid_fraction: float = 0.05
     min_short_side: int = 256
     max_work_pixels: int = 4_000_000
+    dense_retry: bool = True
 
 
 @dataclass
@@ -193,7 +198,9 @@ class PairResult:
     """Outcome of registering frames i and j. ``points_i``/``points_j``: inlier correspondences
     (grid pixels, input placements); ``h``: transform i -> j; ``means``: mean brightness of i and
     j over pixels valid and lit in both (for tone matching); ``window``: the overlap as whole grid
-    pixels (col0, row0, col1, row1), matched at ``decimation`` grid pixels per working pixel."""
+    pixels (col0, row0, col1, row1), matched at ``decimation`` grid pixels per working pixel;
+    ``grid_shifts``: the matcher's coarse-grid shifts that gave this result; ``short_of_inliers``:
+    rejected for too few inliers (the case a denser grid can help)."""
 
     i: int
     j: int
@@ -208,6 +215,8 @@ class PairResult:
     means: tuple[float, float] | None = None
     decimation: float = 1.0
     window: tuple[int, int, int, int] = (0, 0, 0, 0)
+    grid_shifts: int = 1
+    short_of_inliers: bool = False
 
 
 def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config: RegistrationConfig,
@@ -218,8 +227,32 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
     Matches the overlap at a working resolution, fits ``config.model`` with MAGSAC++, refines in
     full-resolution local windows (frame j pre-warped by the coarse fit), fits again, repeats the
     refinement with the latest fit until ``config.refine_passes`` rounds are done, and
-    rejects the pair if it has too few inliers, a large residual or an implausible shift.
+    rejects the pair if it has too few inliers, a large residual or an implausible shift. With
+    ``config.dense_retry``, a pair short of inliers is registered once more with the matcher's
+    dense variant (when it has one), filtered by motion coherence: the dense grid's extra matches
+    sample the same ground 4 px apart, and a wrong patch repeated on four grids agrees with itself,
+    so unfiltered they placed 2 of the eval's 250 ortho pairs hundreds of pixels off.
     """
+    from nacmosaic.match.coherence import CoherentMatcher
+
+    args = (frame_i, frame_j, grid, window, config, shadow_levels, i, j, max_shift_px)
+    result = _register_once(matcher, *args)
+    if (result.accepted or not result.short_of_inliers or not config.dense_retry
+            or not hasattr(matcher, "dense_variant") or getattr(matcher, "grid_shifts", 1) > 1):
+        return result
+    log.info("pair %s - %s: %s; matching again on the dense grid", frame_i.name, frame_j.name, result.reason)
+    dense = matcher.dense_variant()
+    again = _register_once(CoherentMatcher(dense), *args)
+    if again.accepted:
+        again.grid_shifts = dense.grid_shifts
+        return again
+    result.reason += f"; on the dense grid: {again.reason}"
+    return result
+
+
+def _register_once(matcher, frame_i: Frame, frame_j: Frame, grid, window, config: RegistrationConfig,
+                   shadow_levels: tuple[float, float], i: int, j: int, max_shift_px: float | None) -> PairResult:
+    """One registration of the pair with ``matcher`` (see :func:`register_pair`)."""
     col0, row0 = max(int(math.floor(window.x0)), 0), max(int(math.floor(window.y0)), 0)
     col1, row1 = min(int(math.ceil(window.x1)), grid.width), min(int(math.ceil(window.y1)), grid.height)
     w, h = col1 - col0, row1 - row0
@@ -242,7 +275,8 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
     hc, inl, p0, p1, means, n_coarse = (coarse[k] for k in ("h", "inliers", "p0", "p1", "means", "matches"))
     if hc is None:
         return PairResult(i, j, False, f"too few coarse inliers ({int(inl.sum())} of {n_coarse} matches)",
-                          matches=n_coarse, inliers=int(inl.sum()), means=means, decimation=dec, window=box)
+                          matches=n_coarse, inliers=int(inl.sum()), means=means, decimation=dec, window=box,
+                          short_of_inliers=True)
     if dec > 1.01:
         fi, fj = _refine(frame_i, frame_j, grid, hc, p0[inl], matcher, config, box)
     else:  # the overlap was already matched at full resolution
@@ -252,7 +286,7 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
     hf, inl_f = estimate(fi, fj, config.model, threshold=config.threshold)
     if hf is None:
         return PairResult(i, j, False, "no consistent transform at full resolution", matches=n_coarse,
-                          means=means, decimation=dec, window=box)
+                          means=means, decimation=dec, window=box, short_of_inliers=True)
     # The fine stage pulls each match toward its coarse cell by a share of the residual offset, so
     # one refinement leaves a bias that grows with the residual the coarse fit left; matching again
     # with frame j warped by the refined fit starts nearer zero offset (measured on the samples).
@@ -271,6 +305,7 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
                         h=hf, points_i=pi, points_j=pj, means=means, decimation=dec, window=box)
     if result.inliers < config.min_inliers:
         result.accepted, result.reason = False, f"too few inliers ({result.inliers} < {config.min_inliers})"
+        result.short_of_inliers = True
     elif not rms <= config.max_rms:
         result.accepted, result.reason = False, f"RMS residual {rms:.2f} px > {config.max_rms} px"
     elif max_shift_px is not None:

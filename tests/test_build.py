@@ -456,7 +456,7 @@ def test_bad_options_are_one_line_errors(scene, tmp_path):
 SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 
 
-def _register_samples_pair(matcher_name: str, a: str = "nac_A.tif", b: str = "nac_D.tif"):
+def _register_samples_pair(matcher_name: str, a: str = "nac_A.tif", b: str = "nac_D.tif", config=None):
     from nacmosaic.frames import frame_stats, open_frames
     from nacmosaic.geometry import RegistrationConfig, register_pair
     from nacmosaic.match.base import get_matcher
@@ -467,7 +467,7 @@ def _register_samples_pair(matcher_name: str, a: str = "nac_A.tif", b: str = "na
     grid = mosaic_grid([fa, fb], margin_m=110)
     (pair,) = overlap_pairs([footprint(fa, grid), footprint(fb, grid)], margin_px=100 / grid.res)
     levels = (frame_stats(fa).shadow_level, frame_stats(fb).shadow_level)
-    r = register_pair(fa, fb, grid, pair.window, get_matcher(matcher_name), RegistrationConfig(), levels)
+    r = register_pair(fa, fb, grid, pair.window, get_matcher(matcher_name), config or RegistrationConfig(), levels)
     err = {f["file"]: np.array(f["error_px"]) for f in truth["frames"]}
     return r, err[b] - err[a]  # p_b - p_a for a ground point: the difference of the errors
 
@@ -496,6 +496,33 @@ def test_samples_pair_180_deg_apart_registers_with_the_learned_matcher():
     r, expected = _register_samples_pair("loftr")
     assert r.accepted, r.reason
     assert np.allclose(np.median(r.points_j - r.points_i, axis=0), expected, atol=0.5)
+
+
+def test_a_pair_short_of_inliers_is_registered_again_on_a_denser_grid():
+    """C-D (suns 108 deg apart) is the samples' weakest pair. Asked for one inlier more than the
+    8 px grid gives, it is matched again with the dense variant (coarse grid at 4 half-cell
+    shifts, two-way, filtered) and accepted there, within 1 px of the truth (this pair alone is
+    0.5-0.8 px off on either grid; the adjustment over all pairs does better)."""
+    from dataclasses import replace
+
+    from nacmosaic.errors import NacMosaicError
+    from nacmosaic.geometry import RegistrationConfig
+    from nacmosaic.match.base import get_matcher
+
+    if not (SAMPLES / "truth.json").exists():
+        pytest.skip("samples not rendered (python -m synth.nac_samples samples)")
+    try:
+        get_matcher("loftr")
+    except NacMosaicError as err:
+        pytest.skip(f"learned matcher not installed: {err}")
+    once, expected = _register_samples_pair("loftr", "nac_C.tif", "nac_D.tif",
+                                            replace(RegistrationConfig(), dense_retry=False))
+    assert once.accepted and once.grid_shifts == 1
+    demanding = replace(RegistrationConfig(), min_inliers=once.inliers + 1)
+    again, _ = _register_samples_pair("loftr", "nac_C.tif", "nac_D.tif", demanding)
+    assert again.accepted, again.reason
+    assert again.grid_shifts == 4 and again.inliers > once.inliers
+    assert np.allclose(np.median(again.points_j - again.points_i, axis=0), expected, atol=1.0)
 
 
 def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path):

@@ -18,9 +18,9 @@ import pytest
 
 from nacmosaic.errors import InputError, ModelError
 from nacmosaic.match.base import get_matcher
-from nacmosaic.match.loftr import (CoarseFeatures, LoftrOnnxMatcher, coarse_confidence_rows, dual_softmax_best,
-                                   prepare_pair, select_coarse_matches, select_matches_from_features,
-                                   shift_pair, working_size)
+from nacmosaic.match.loftr import (DENSE_MAX_FINE_STD, CoarseFeatures, LoftrOnnxMatcher, coarse_confidence_rows,
+                                   dual_softmax_best, prepare_pair, select_coarse_matches,
+                                   select_matches_from_features, shift_pair, working_size)
 from nacmosaic.models import find_manifest, read_manifest, sha256_file, write_manifest
 
 PATCH_TEMPERATURE = 0.02
@@ -414,3 +414,13 @@ def test_grid_shifts_pool_matches_from_half_cell_shifted_grids(patch_model):
     assert runs[4].info["grid_shifts"] == 4 and runs[4].info["coarse_matches"] >= len(runs[4])
     with pytest.raises(InputError, match="must be 1, 2 or 4"):
         LoftrOnnxMatcher(patch_model, grid_shifts=3)
+    # the dense variant (build's retry of a pair short of inliers) shares the model and matches as
+    # a matcher made with its settings; the original keeps its own
+    base = LoftrOnnxMatcher(patch_model)
+    dense = base.dense_variant()
+    assert (dense.grid_shifts, dense.symmetric_fine, dense.max_fine_std) == (4, True, DENSE_MAX_FINE_STD)
+    assert (base.grid_shifts, base.symmetric_fine, base.max_fine_std) == (1, False, None)
+    assert dense._coarse is base._coarse
+    made = LoftrOnnxMatcher(patch_model, grid_shifts=4, symmetric_fine=True, max_fine_std=DENSE_MAX_FINE_STD)
+    a, b = dense.match(im0, im1, mask0=mask0), made.match(im0, im1, mask0=mask0)
+    assert len(a) > 0 and np.array_equal(a.points0, b.points0) and np.array_equal(a.points1, b.points1)

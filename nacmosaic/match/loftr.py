@@ -39,6 +39,7 @@ full-resolution input with :meth:`Matches.scaled`.
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import time
@@ -391,6 +392,14 @@ class LoftrPipeline:
 
     def _run_fine(self, state, i_ids: np.ndarray, j_ids: np.ndarray) -> np.ndarray:  # pragma: no cover
         raise NotImplementedError
+
+    def dense_variant(self) -> "LoftrPipeline":
+        """This matcher with the settings of eval's ``+dense+2way+sharp`` (``match --grid-shifts 4
+        --two-way-fine --max-fine-std 0.7``): the coarse grid at 4 half-cell shifts, two-way
+        refinement, matches with a flat fine heat map dropped. A shallow copy sharing the model."""
+        other = copy.copy(self)
+        other.grid_shifts, other.symmetric_fine, other.max_fine_std = 4, True, DENSE_MAX_FINE_STD
+        return other
 
     def _swap_state(self, state):  # pragma: no cover - abstract
         raise NotImplementedError
