@@ -472,6 +472,19 @@ def _register_samples_pair(matcher_name: str, a: str = "nac_A.tif", b: str = "na
     return r, err[b] - err[a]  # p_b - p_a for a ground point: the difference of the errors
 
 
+def _need_samples_and_learned_matcher() -> None:
+    """Skip unless the committed samples are rendered and the bundled learned matcher loads."""
+    from nacmosaic.errors import NacMosaicError
+    from nacmosaic.match.base import get_matcher
+
+    if not (SAMPLES / "truth.json").exists():
+        pytest.skip("samples not rendered (python -m synth.nac_samples samples)")
+    try:
+        get_matcher("loftr")
+    except NacMosaicError as err:
+        pytest.skip(f"learned matcher not installed: {err}")
+
+
 def test_samples_pair_180_deg_apart_defeats_sift():
     """What SIFT gives on the 180-deg pair: no consistent matches, the pair is rejected (this is
     the case the learned matcher exists for)."""
@@ -484,15 +497,7 @@ def test_samples_pair_180_deg_apart_defeats_sift():
 
 
 def test_samples_pair_180_deg_apart_registers_with_the_learned_matcher():
-    from nacmosaic.errors import NacMosaicError
-    from nacmosaic.match.base import get_matcher
-
-    if not (SAMPLES / "truth.json").exists():
-        pytest.skip("samples not rendered (python -m synth.nac_samples samples)")
-    try:
-        get_matcher("loftr")
-    except NacMosaicError as err:
-        pytest.skip(f"learned matcher not installed: {err}")
+    _need_samples_and_learned_matcher()
     r, expected = _register_samples_pair("loftr")
     assert r.accepted, r.reason
     assert np.allclose(np.median(r.points_j - r.points_i, axis=0), expected, atol=0.5)
@@ -505,16 +510,9 @@ def test_a_pair_short_of_inliers_is_registered_again_on_a_denser_grid():
     0.5-0.8 px off on either grid; the adjustment over all pairs does better)."""
     from dataclasses import replace
 
-    from nacmosaic.errors import NacMosaicError
     from nacmosaic.geometry import RegistrationConfig
-    from nacmosaic.match.base import get_matcher
 
-    if not (SAMPLES / "truth.json").exists():
-        pytest.skip("samples not rendered (python -m synth.nac_samples samples)")
-    try:
-        get_matcher("loftr")
-    except NacMosaicError as err:
-        pytest.skip(f"learned matcher not installed: {err}")
+    _need_samples_and_learned_matcher()
     once, expected = _register_samples_pair("loftr", "nac_C.tif", "nac_D.tif",
                                             replace(RegistrationConfig(), dense_retry=False))
     assert once.accepted and once.grid_shifts == 1
@@ -557,13 +555,7 @@ def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
     Measured with the shipped weights: 0.11-0.31 px per frame with the default two refinement
     rounds, 0.15-0.34 with one (the first weights reached only 0.34-0.60). SIFT leaves the bottom
     row unregistered."""
-    from nacmosaic.errors import NacMosaicError
-    from nacmosaic.match.base import get_matcher
-
-    try:
-        get_matcher("loftr")
-    except NacMosaicError as err:
-        pytest.skip(f"learned matcher not installed: {err}")
+    _need_samples_and_learned_matcher()
     truth = json.loads((SAMPLES / "truth.json").read_text())
     out = tmp_path / "mosaic.tif"
     result = _invoke(["build", *sorted((SAMPLES / "frames").glob("*.tif")), "-o", out])
