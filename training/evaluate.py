@@ -284,25 +284,25 @@ def registration_method() -> str:
             f"{c.max_points} spread, adjustment regularization {reg}")
 
 
-def registration_error(sample, matches: Matches, config=None) -> float:
+def registration_error(sample, matches: Matches) -> float:
     """RMS distance (px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side, pixel
     centres from 0 to W - 1 and H - 1, those with ground truth) between their ground-truth image
-    in image1 and where ``nacmosaic build`` would place image1 from these matches alone, as it
-    places a frame: a robust fit of its model (``config``, default :class:`RegistrationConfig`:
-    MAGSAC++ homography, 1 px inlier threshold), the pair rejected as build rejects one (fewer
-    than ``min_inliers`` inliers), at most ``max_points`` inliers spread over their extent, then
-    the global adjustment with image0 fixed (:func:`nacmosaic.adjust.adjust`, which pulls
-    rotation, scale and perspective towards identity because map-projected frames are off mainly
-    by shifts; so matches bunched in a small lit patch do not tilt the whole frame, as a free
-    homography fitted to them does). The error is measured in image0 pixels. ``inf`` when the pair would be rejected or fewer than 4 grid points have ground
-    truth; NaN for a perspective pair, whose relief no plane transform describes (which plane the
-    fit picks there says nothing about the matcher)."""
+    in image1 and where ``nacmosaic build`` would place image1 from these matches alone, with its
+    default :class:`RegistrationConfig`: a MAGSAC++ homography (1 px inlier threshold), the pair
+    rejected as build rejects one (fewer than ``min_inliers`` inliers), at most ``max_points``
+    inliers spread over their extent, then the global adjustment with image0 fixed
+    (:func:`nacmosaic.adjust.adjust`, which pulls rotation, scale and perspective towards identity
+    because map-projected frames are off mainly by shifts; so matches bunched in a small lit patch
+    do not tilt the whole frame, as a free homography fitted to them does). Measured in image0
+    pixels. ``inf`` when the pair would be rejected or fewer than 4 grid points have ground truth;
+    NaN for a perspective pair, whose relief no plane transform describes (which plane the fit
+    picks there says nothing about the matcher)."""
     from nacmosaic.adjust import Constraint, adjust
     from nacmosaic.geometry import RegistrationConfig, apply, estimate, spread_points
 
     if sample.kind != "ortho":
         return float("nan")
-    config = config or RegistrationConfig()
+    config = RegistrationConfig()
     if len(matches) < 4:
         return float("inf")
     p0 = np.asarray(matches.points0, np.float64)
@@ -323,7 +323,7 @@ def registration_error(sample, matches: Matches, config=None) -> float:
     xy1, valid = sample.map_points(grid)
     xy1 = np.asarray(xy1, np.float64)
     valid = np.asarray(valid, bool) & np.all(np.isfinite(xy1), axis=1)
-    if valid.sum() < 4 or h1 is None:
+    if valid.sum() < 4:
         return float("inf")
     d = apply(h1, xy1[valid]) - grid[valid]
     rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
