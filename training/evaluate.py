@@ -64,7 +64,8 @@ import torch
 from nacmosaic.atomic import atomic_output
 from nacmosaic.errors import InputError, OutputError
 from nacmosaic.match.base import Matcher, Matches, get_matcher
-from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD, CoarseFeatures, LoftrPipeline
+from nacmosaic.match.loftr import (DEFAULT_MAX_FINE_STD, DENSE_GRID_SHIFTS, DENSE_MAX_FINE_STD, CoarseFeatures,
+                                   LoftrPipeline)
 from nacmosaic.progress import track
 
 log = logging.getLogger(__name__)
@@ -167,10 +168,9 @@ SHARP_SUFFIX = "+sharp"
 #: (:mod:`nacmosaic.match.coherence`; ``loftr+coherent``, ``loftr+2way+sharp+coherent``)
 COHERENT_SUFFIX = "+coherent"
 #: suffix of a LoFTR matcher spec that matches on the coarse grid at all four half-cell shifts
-#: (``loftr+dense``: ``grid_shifts`` :data:`DENSE_GRID_SHIFTS` of
+#: (``loftr+dense``: ``grid_shifts`` :data:`~nacmosaic.match.loftr.DENSE_GRID_SHIFTS` of
 #: :class:`~nacmosaic.match.loftr.LoftrPipeline`)
 DENSE_SUFFIX = "+dense"
-DENSE_GRID_SHIFTS = 4
 #: the suffixes in canonical order (the order their steps run in)
 SUFFIXES = (DENSE_SUFFIX, TWO_WAY_SUFFIX, SHARP_SUFFIX, COHERENT_SUFFIX)
 #: the suffixes that only LoFTR matchers take

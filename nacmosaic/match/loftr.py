@@ -73,6 +73,8 @@ DEFAULT_MAX_FINE_STD = 0.9
 #: 0.5-1.0 with four grid shifts: there the count no longer binds, and 0.65-0.7 put the most cells on
 #: target (seen 11 of 15 against 10 at 0.9, persp-B 6 of 6 against 4); 0.7 keeps more matches
 DENSE_MAX_FINE_STD = 0.7
+#: the coarse-grid shifts of the dense variant (eval's ``+dense``, build's retry): a 4 px grid
+DENSE_GRID_SHIFTS = 4
 
 
 @dataclass(frozen=True)
@@ -398,7 +400,7 @@ class LoftrPipeline:
         --two-way-fine --max-fine-std 0.7``): the coarse grid at 4 half-cell shifts, two-way
         refinement, matches with a flat fine heat map dropped. A shallow copy sharing the model."""
         other = copy.copy(self)
-        other.grid_shifts, other.symmetric_fine, other.max_fine_std = 4, True, DENSE_MAX_FINE_STD
+        other.grid_shifts, other.symmetric_fine, other.max_fine_std = DENSE_GRID_SHIFTS, True, DENSE_MAX_FINE_STD
         return other
 
     def _swap_state(self, state):  # pragma: no cover - abstract
