@@ -17,6 +17,7 @@ import numpy as np
 
 from nacmosaic.errors import InputError
 from nacmosaic.frames import Frame, read_window, source_coords
+from nacmosaic.match.coherence import CoherentMatcher
 
 log = logging.getLogger(__name__)
 
@@ -233,8 +234,6 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid, window, matcher, config:
     sample the same ground 4 px apart, and a wrong patch repeated on four grids agrees with itself,
     so unfiltered they placed 2 of the eval's 250 ortho pairs hundreds of pixels off.
     """
-    from nacmosaic.match.coherence import CoherentMatcher
-
     args = (frame_i, frame_j, grid, window, config, shadow_levels, i, j, max_shift_px)
     result = _register_once(matcher, *args)
     if (result.accepted or not result.short_of_inliers or not config.dense_retry
