@@ -15,7 +15,7 @@ from typing import Callable, Protocol, Sequence
 import cv2
 import numpy as np
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 
 
 class Blender(Protocol):

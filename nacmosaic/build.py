@@ -23,15 +23,15 @@ import numpy as np
 from affine import Affine
 
 from nacmosaic.adjust import Constraint, adjust, best_connected, solve_gains
-from nacmosaic.atomic import atomic_output, check_output_path
+from nacbase.atomic import atomic_output, check_output_path
 from nacmosaic.compose import (ComposeConfig, Placement, compose, corrected_bbox, output_grid, shift_matrix,
                                write_cog)
-from nacmosaic.errors import InputError, NacMosaicError, RegistrationError
+from nacbase.errors import InputError, NacMosaicError, RegistrationError
 from nacmosaic.frames import Frame, FrameStats, frame_stats, open_frame, open_frames
 from nacmosaic.geometry import (NO_OVERLAP, PairResult, RegistrationConfig, apply, check_model, register_pair,
                                 residuals, warp_to_grid)
 from nacmosaic.overlap import MosaicGrid, connected_groups, footprint, isolated_frames, mosaic_grid, overlap_pairs
-from nacmosaic.progress import track
+from nacbase.progress import track
 from nacmosaic.report import preview_path, report_path, write_json, write_preview
 
 log = logging.getLogger(__name__)

@@ -23,12 +23,12 @@ from rasterio.errors import RasterioError
 from rasterio.windows import Window
 
 from nacmosaic.blend import get_blender
-from nacmosaic.errors import OutputError
+from nacbase.errors import OutputError
 from nacmosaic.frames import Frame
 from nacmosaic.geometry import apply, warp_to_grid
 from nacmosaic.overlap import MosaicGrid, frame_edge_points, frame_to_map
-from nacmosaic.progress import track
-from nacmosaic.rasters import open_raster
+from nacbase.progress import track
+from nacbase.rasters import open_raster
 
 log = logging.getLogger(__name__)
 

@@ -26,9 +26,9 @@ from rasterio.enums import Resampling
 from rasterio.errors import RasterioError, RasterioIOError
 from rasterio.windows import Window
 
-from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
-from nacmosaic.geo import map_to_pixel_centre
-from nacmosaic.rasters import open_raster
+from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
+from nacbase.geo import map_to_pixel_centre
+from nacbase.rasters import open_raster
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.frames import Frame, read_window, source_coords
 from nacmosaic.match.coherence import CoherentMatcher
 

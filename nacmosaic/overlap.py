@@ -16,7 +16,7 @@ import numpy as np
 from affine import Affine
 from rasterio.crs import CRS
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.frames import Frame, _same_crs
 
 log = logging.getLogger(__name__)
@@ -100,7 +100,7 @@ def frame_edge_points(frame: Frame, n: int = 9) -> np.ndarray:
 
 def frame_to_map(frame: Frame, points_xy: np.ndarray, crs: CRS | None) -> np.ndarray:
     """Frame pixel-centre points -> map metres in ``crs``, (N, 2)."""
-    from nacmosaic.geo import pixel_centre_to_map
+    from nacbase.geo import pixel_centre_to_map
 
     m = pixel_centre_to_map(frame.transform, points_xy)
     if crs is not None and frame.crs is not None and not _same_crs(crs, frame.crs):

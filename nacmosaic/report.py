@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 from rasterio.enums import Resampling
 
-from nacmosaic.atomic import atomic_output
+from nacbase.atomic import atomic_output
 from nacmosaic.match.base import to_uint8
-from nacmosaic.rasters import open_raster
+from nacbase.rasters import open_raster
 
 
 def report_path(output: Path) -> Path:

@@ -36,8 +36,8 @@ from typing import Any, Callable, Iterable, Sequence
 import cv2
 import numpy as np
 
-from nacmosaic.atomic import atomic_output
-from nacmosaic.errors import DatasetError, NacMosaicError, OutputError
+from nacbase.atomic import atomic_output
+from nacbase.errors import DatasetError, NacMosaicError, OutputError
 from synth.render import Sun
 
 FORMAT = "nacmosaic-pairs"

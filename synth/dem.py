@@ -19,8 +19,8 @@ import scipy.fft
 from affine import Affine
 from scipy.ndimage import gaussian_filter1d
 
-from nacmosaic.errors import InputError
-from nacmosaic.progress import track
+from nacbase.errors import InputError
+from nacbase.progress import track
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,8 @@ import warnings
 import numpy as np
 from scipy import ndimage
 
-from nacmosaic.atomic import atomic_output, check_output_path
-from nacmosaic.errors import InputError, OutputError, RasterReadError, UnsupportedFormatError
+from nacbase.atomic import atomic_output, check_output_path
+from nacbase.errors import InputError, OutputError, RasterReadError, UnsupportedFormatError
 from synth.dem import Dem
 
 log = logging.getLogger(__name__)

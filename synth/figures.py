@@ -15,9 +15,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from nacmosaic.atomic import check_output_path
-from nacmosaic.errors import InputError
-from nacmosaic.progress import track
+from nacbase.atomic import check_output_path
+from nacbase.errors import InputError
+from nacbase.progress import track
 from synth.dataset import write_png
 from synth.pairs import DemSpec, check_sun, resolve_dem
 from synth.render import PHOTOMETRY, Sun, render_ortho

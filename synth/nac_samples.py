@@ -22,8 +22,8 @@ import numpy as np
 import rasterio
 from affine import Affine
 
-from nacmosaic.atomic import atomic_output
-from nacmosaic.errors import InputError
+from nacbase.atomic import atomic_output
+from nacbase.errors import InputError
 
 # (azimuth_deg, elevation_deg) of frames A, B, C (top row) and D, E, F (bottom row). A and D (suns
 # 180 deg apart) get the higher elevations: with D's sun at 1.5 deg from the south, their whole

@@ -30,8 +30,8 @@ from typing import Sequence
 
 import numpy as np
 
-from nacmosaic.errors import InputError
-from nacmosaic.progress import track
+from nacbase.errors import InputError
+from nacbase.progress import track
 from synth.dataset import (MANIFEST, append_manifest, begin_dataset, check_output_dataset,
                            finish_dataset, make_meta, masked_shadow, pair_rng, read_manifest, read_png,
                            sample_correspondences, sun_to_json, write_png, OrthoMapping)

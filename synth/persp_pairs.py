@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nacmosaic.errors import InputError
-from nacmosaic.progress import track
+from nacbase.errors import InputError
+from nacbase.progress import track
 from synth.dataset import (MANIFEST, CameraModel, PerspectiveMapping, append_manifest, begin_dataset,
                            check_output_dataset, finish_dataset, make_meta, masked_shadow, pair_rng,
                            read_manifest, sample_correspondences, sun_to_json, write_npy, write_png)

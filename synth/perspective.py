@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from synth.render import (Sun, _check_heights, bounce_field, cast_shadow_mask, check_render_inputs,
                           cos_incidence, default_exposure, quantise, reflectance, surface_normals)
 

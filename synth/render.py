@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 
 PHOTOMETRY: tuple[str, ...] = ("lunar_lambert", "lommel_seeliger", "lambert")
 DTYPES: tuple[str, ...] = ("uint8", "uint16")

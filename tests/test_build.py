@@ -474,7 +474,7 @@ def _register_samples_pair(matcher_name: str, a: str = "nac_A.tif", b: str = "na
 
 def _need_samples_and_learned_matcher() -> None:
     """Skip unless the committed samples are rendered and the bundled learned matcher loads."""
-    from nacmosaic.errors import NacMosaicError
+    from nacbase.errors import NacMosaicError
     from nacmosaic.match.base import get_matcher
 
     if not (SAMPLES / "truth.json").exists():

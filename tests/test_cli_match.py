@@ -48,7 +48,7 @@ def run(*args):
     if result.exit_code != 0 and result.exception is not None and not isinstance(result.exception, SystemExit):
         import click
 
-        from nacmosaic.errors import NacMosaicError
+        from nacbase.errors import NacMosaicError
 
         assert isinstance(result.exception, (NacMosaicError, click.ClickException)), repr(result.exception)
         text = str(result.exception.message if hasattr(result.exception, "message") else result.exception)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.match.base import Matches
 from nacmosaic.match.coherence import CoherenceConfig, CoherentMatcher, coherent_mask, filter_coherent
 

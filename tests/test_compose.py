@@ -10,7 +10,7 @@ from scipy.ndimage import gaussian_filter
 
 from nacmosaic.blend import BLENDERS, collapse, fill_invalid, get_blender, laplacian_pyramid
 from nacmosaic.compose import ComposeConfig, Placement, compose, to_dtype, write_cog
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.frames import open_frame
 from nacmosaic.overlap import mosaic_grid
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from nacmosaic.errors import DatasetError, OutputError
+from nacbase.errors import DatasetError, OutputError
 from synth.dataset import (CameraModel, OrthoMapping, PairSample, PerspectiveMapping, append_manifest,
                            bilinear, check_output_dataset, load_dataset, make_meta, masked_shadow,
                            read_manifest, sample_correspondences, write_meta)

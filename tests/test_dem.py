@@ -6,7 +6,7 @@ import numpy as np
 import pyproj
 import pytest
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from synth.dem import (PRESETS, Craters, Dem, DemConfig, crater_shape, cumulative_density,
                        fractal_relief, generate_dem, sample_craters, stamp_crater, stamp_craters)
 

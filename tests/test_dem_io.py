@@ -10,7 +10,7 @@ import rasterio
 import rasterio.errors
 from affine import Affine
 
-from nacmosaic.errors import InputError, OutputError, RasterReadError, UnsupportedFormatError
+from nacbase.errors import InputError, OutputError, RasterReadError, UnsupportedFormatError
 from synth.dem import Dem, crs_wkt, generate_dem
 from synth.dem_io import NODATA, read_dem, write_dem
 

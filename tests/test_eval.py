@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from nacmosaic.errors import InputError, OutputError  # noqa: E402
+from nacbase.errors import InputError, OutputError  # noqa: E402
 from nacmosaic.match.base import Matches, register_matcher  # noqa: E402
 from synth.dataset import MANIFEST, append_manifest, make_meta, write_meta, write_png  # noqa: E402
 from training.evaluate import EvalConfig, aggregate, bin_angle, evaluate, lit_shared_cells, make_matcher  # noqa: E402

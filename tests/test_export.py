@@ -8,7 +8,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from nacmosaic.errors import OutputError
+from nacbase.errors import OutputError
 from nacmosaic.match.loftr import CoarseFeatures, coarse_confidence_rows
 from nacmosaic.models import read_manifest, sha256_file
 from training.checkpoint import load_checkpoint, save_checkpoint

@@ -9,7 +9,7 @@ import pytest
 import rasterio
 from affine import Affine
 
-from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
+from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.frames import (Sun, frame_stats, open_frame, open_frames, read_sun_csv, read_window,
                               source_coords, sun_from_tags)
 

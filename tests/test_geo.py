@@ -1,7 +1,7 @@
 import numpy as np
 from affine import Affine
 
-from nacmosaic.geo import map_to_pixel_centre, pixel_centre_to_map
+from nacbase.geo import map_to_pixel_centre, pixel_centre_to_map
 
 
 def test_pixel_centre_convention_and_round_trip():

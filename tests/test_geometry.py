@@ -8,7 +8,7 @@ import rasterio
 from affine import Affine
 from scipy.ndimage import gaussian_filter
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.frames import open_frame
 from nacmosaic.geometry import (MODELS, RegistrationConfig, apply, check_model, estimate, fit, register_pair,
                                 residuals, warp_to_grid)
@@ -112,7 +112,7 @@ def test_refine_passes_remove_the_learned_matchers_pull_toward_its_cells(tmp_pat
     a pair matched once at full resolution lands 0.3-0.8 px off (measured with the shipped
     weights); a second round on the pre-warped frame starts near zero offset and lands within
     0.1 px."""
-    from nacmosaic.errors import NacMosaicError
+    from nacbase.errors import NacMosaicError
 
     try:
         matcher = get_matcher("loftr")

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from training.losses import LossConfig, coarse_focal_loss, fine_l2_std_loss, loftr_loss
 
 

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nacmosaic.errors import InputError, ModelError
+from nacbase.errors import InputError, ModelError
 from nacmosaic.match.base import get_matcher
 from nacmosaic.match.loftr import (DENSE_MAX_FINE_STD, CoarseFeatures, LoftrOnnxMatcher, coarse_confidence_rows,
                                    dual_softmax_best, prepare_pair, select_coarse_matches,

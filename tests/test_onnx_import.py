@@ -9,7 +9,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from nacmosaic.errors import ModelError
+from nacbase.errors import ModelError
 from training.export import export_onnx, output_paths
 from training.model import build_model
 from training.onnx_import import BUNDLED, is_onnx_init, model_from_onnx

@@ -9,7 +9,7 @@ import pytest
 from affine import Affine
 from rasterio.crs import CRS
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.frames import Frame
 from nacmosaic.overlap import (connected_groups, footprint, isolated_frames, mosaic_grid, overlap_pairs)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nacmosaic.errors import InputError, OutputError
+from nacbase.errors import InputError, OutputError
 from synth.dataset import load_dataset, masked_shadow
 from synth.dem import generate_dem
 from synth.pairs import (ANCHOR_SUNS, OBSERVATION_SUNS, OrthoPairConfig, Window, anchor_window_grid,

@@ -4,7 +4,7 @@ avoid shadows and agree with synth.perspective, camera sampling, determinism and
 import numpy as np
 import pytest
 
-from nacmosaic.errors import InputError, OutputError
+from nacbase.errors import InputError, OutputError
 from synth.dataset import bilinear, load_dataset, masked_shadow
 from synth.dem import generate_dem
 from synth.persp_pairs import CAM0_SUN, FRAME_SUNS, PerspPairConfig, write_persp_pairs

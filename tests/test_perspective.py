@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_dilation, gaussian_filter
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from synth.perspective import (PerspectiveRender, PinholeCamera, _bilinear, correspondences,
                                nadir_position, raycast, render_perspective)
 from synth.render import Sun, render_ortho

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from nacmosaic.errors import InputError, NacMosaicError
+from nacbase.errors import InputError, NacMosaicError
 from synth.render import (PHOTOMETRY, OrthoRender, Sun, cast_shadow_mask, default_exposure,
                           lunar_lambert_weight, reflectance, render_ortho, surface_normals)
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from training.model import FINE_OFFSET_SCALE, cell_to_pixel
 from training.supervision import cell_valid, coarse_targets, fine_targets, grid_mapping, translation_mapping
 

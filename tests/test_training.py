@@ -7,7 +7,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from nacmosaic.errors import InputError, ModelError, OutputError
+from nacbase.errors import InputError, ModelError, OutputError
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.data import DataConfig, MapPairSource, procedural_maps, validation_pairs
 from training.model import MODEL_CONFIGS, build_model, count_parameters

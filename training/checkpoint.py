@@ -17,8 +17,8 @@ from typing import Any
 
 import torch
 
-from nacmosaic.atomic import atomic_output
-from nacmosaic.errors import ModelError
+from nacbase.atomic import atomic_output
+from nacbase.errors import ModelError
 from training.model import MODEL_CONFIGS, LoFTRMatcher, build_model
 
 FORMAT = "nacmosaic-loftr"

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nacmosaic.errors import DatasetError, InputError
+from nacbase.errors import DatasetError, InputError
 from training.model import COARSE_STRIDE
 from training.supervision import Mapping, coarse_targets
 

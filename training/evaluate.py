@@ -61,12 +61,12 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from nacmosaic.atomic import atomic_output
-from nacmosaic.errors import InputError, OutputError
+from nacbase.atomic import atomic_output
+from nacbase.errors import InputError, OutputError
 from nacmosaic.match.base import Matcher, Matches, get_matcher
 from nacmosaic.match.loftr import (DEFAULT_MAX_FINE_STD, DENSE_GRID_SHIFTS, DENSE_MAX_FINE_STD, CoarseFeatures,
                                    LoftrPipeline)
-from nacmosaic.progress import track
+from nacbase.progress import track
 
 log = logging.getLogger(__name__)
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nacmosaic.atomic import atomic_output, check_output_path
-from nacmosaic.errors import InputError
+from nacbase.atomic import atomic_output, check_output_path
+from nacbase.errors import InputError
 from nacmosaic.match.files import read_raster
 from nacmosaic.match.loftr import prepare_pair
 

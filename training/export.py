@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from nacmosaic.atomic import atomic_output, check_output_path
-from nacmosaic.errors import InputError, ModelError
+from nacbase.atomic import atomic_output, check_output_path
+from nacbase.errors import InputError, ModelError
 from nacmosaic.match.loftr import COARSE_OUTPUT_FEATURES, CoarseFeatures, coarse_confidence_rows
 from training.checkpoint import load_checkpoint
 from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW, LoFTRMatcher, coarse_matches, config_summary

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from kornia.feature.loftr.backbone.resnet_fpn import BasicBlock, ResNetFPN_8_2, 
 from kornia.feature.loftr.loftr_module import FinePreprocess, LocalFeatureTransformer
 from torch import Tensor, nn
 
-from nacmosaic.errors import InputError, ModelError
+from nacbase.errors import InputError, ModelError
 
 COARSE_STRIDE = 8
 FINE_STRIDE = 2

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from nacmosaic.errors import ModelError
+from nacbase.errors import ModelError
 from nacmosaic.models import find_manifest, read_manifest
 from training.export import onnx_parity, torch_reference, tracing_sample
 from training.model import MODEL_CONFIGS, LoFTRMatcher, build_model

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from training.model import COARSE_STRIDE, FINE_OFFSET_SCALE
 
 Mapping = Callable[[Tensor], Tensor]

@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from nacmosaic.errors import InputError, ModelError, OutputError
-from nacmosaic.progress import progress_enabled
+from nacbase.errors import InputError, ModelError, OutputError
+from nacbase.progress import progress_enabled
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.data import DataConfig, MapPairSource, build_source, chance_ra, collate, procedural_maps, \
     sample_batch, validation_pairs

@@ -11,7 +11,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 
 
 @dataclass(frozen=True)

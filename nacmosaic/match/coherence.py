@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 from nacmosaic.match.base import Matcher, Matches
 
 

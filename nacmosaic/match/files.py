@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nacmosaic.atomic import atomic_output, check_output_path
-from nacmosaic.errors import InputError, RasterReadError, UnsupportedFormatError
+from nacbase.atomic import atomic_output, check_output_path
+from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacmosaic.match.base import Matches, get_matcher
 from nacmosaic.match.coherence import CoherentMatcher
-from nacmosaic.rasters import open_raster
+from nacbase.rasters import open_raster
 
 log = logging.getLogger(__name__)
 

@@ -50,7 +50,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nacmosaic.errors import InputError, ModelError
+from nacbase.errors import InputError, ModelError
 from nacmosaic.match.base import Matches, register_matcher, to_uint8
 from nacmosaic.models import ModelManifest, find_manifest, read_manifest
 

@@ -13,8 +13,8 @@ import os
 import cv2
 import numpy as np
 
-from nacmosaic.atomic import atomic_output
-from nacmosaic.errors import OutputError
+from nacbase.atomic import atomic_output
+from nacbase.errors import OutputError
 from nacmosaic.match.base import Matches, to_uint8
 
 _CV_MAPS = {"jet": cv2.COLORMAP_JET, "turbo": cv2.COLORMAP_TURBO, "viridis": cv2.COLORMAP_VIRIDIS,

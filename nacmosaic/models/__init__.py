@@ -4,7 +4,7 @@ An exported model is two ONNX graphs (coarse and fine) plus a JSON sidecar, the 
 manifest records the graph files (relative to the manifest), their sha256, the model config, the
 strides and the matching thresholds; see ``nacmosaic/models/README.md`` for the schema. Every graph
 is checked against its sha256 before ONNX Runtime opens it, so a truncated or swapped file fails
-with :class:`~nacmosaic.errors.ModelError` instead of matching badly.
+with :class:`~nacbase.errors.ModelError` instead of matching badly.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from nacmosaic.errors import ModelError
+from nacbase.errors import ModelError
 
 MODELS_DIR = Path(__file__).resolve().parent
 BUNDLED_MANIFEST = "loftr.json"
@@ -182,7 +182,7 @@ def write_manifest(path: str | os.PathLike, coarse: str | os.PathLike, fine: str
     ``fields``: the other keys of the schema (``name``, ``config``, ``coarse_stride``, ``threshold``,
     ...). Returns the JSON object written.
     """
-    from nacmosaic.atomic import atomic_output
+    from nacbase.atomic import atomic_output
 
     p = Path(path)
     data = {

@@ -12,7 +12,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from nacmosaic.errors import OutputError
+from nacbase.errors import OutputError
 
 
 def check_output_path(

@@ -1,5 +1,6 @@
-"""Error types. Every user-facing failure is a :class:`NacMosaicError` whose message names the
-file (or option) and the problem in one line; the CLI prints it without a traceback.
+"""Error types shared by every layer. Every user-facing failure is a :class:`NacMosaicError` whose
+message names the file (or parameter) and the problem in one line; the CLI prints it without a
+traceback.
 
 Subclasses also inherit the builtin they resemble, so callers may catch ``ValueError`` or
 ``OSError`` as usual.
@@ -14,6 +15,20 @@ class NacMosaicError(Exception):
 
 class InputError(NacMosaicError, ValueError):
     """A parameter or option value is invalid (e.g. sun elevation outside 0-90 deg)."""
+
+
+class ParameterError(InputError):
+    """A library parameter has an invalid value. ``parameter`` is the Python name (``grid_shifts``);
+    the CLI shows the flag that sets it (``--grid-shifts``) in its place."""
+
+    def __init__(self, parameter: str, problem: str):
+        self.parameter = parameter
+        self.problem = problem
+        super().__init__(f"{parameter} {problem}")
+
+    def worded_for(self, name: str) -> str:
+        """The message with ``name`` (e.g. a CLI flag) standing for the parameter."""
+        return f"{name} {self.problem}"
 
 
 class RasterReadError(NacMosaicError, OSError):

@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from nacmosaic.errors import InputError
+from nacbase.errors import InputError
 
 synth_app = typer.Typer(no_args_is_help=True, add_completion=False,
                         help="Synthetic lunar DEMs, renders and pair datasets with ground truth.")

@@ -1,0 +1,69 @@
+"""CLI commands for the build stage (registered by :mod:`nacmosaic.cli`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def build_cmd(
+    frames: List[Path] = typer.Argument(..., help="Input frames: GeoTIFF, ISIS3 .cub, PDS3 .IMG/.LBL."),
+    output: Path = typer.Option(..., "--output", "-o", help="Output mosaic (Cloud-Optimized GeoTIFF)."),
+    crs: Optional[str] = typer.Option(None, help="Mosaic CRS, e.g. IAU_2015:30135 (default: first frame's)."),
+    res: Optional[float] = typer.Option(None, help="Mosaic pixel size in metres (default: finest input)."),
+    search_margin: float = typer.Option(100.0, "--search-margin",
+                                        help="Georeferencing uncertainty in metres: footprints are grown by it."),
+    matcher: Optional[str] = typer.Option(None, help="sift, loftr or onnx:PATH (default: loftr if installed, else sift)."),
+    model: str = typer.Option("homography", help="translation, similarity, affine or homography."),
+    anchor: Optional[str] = typer.Option(None, help="Frame kept fixed (file name or index; default best-connected)."),
+    reference: Optional[Path] = typer.Option(None, help="Georeferenced basemap the mosaic is tied to."),
+    require_connected: bool = typer.Option(False, "--require-connected",
+                                           help="Fail unless every frame registers into one group."),
+    blend: str = typer.Option("multiband", help="multiband, feather or none."),
+    tone: str = typer.Option("none", help="none or gain (match brightness across overlaps)."),
+    sun: Optional[Path] = typer.Option(None, "--sun", help="CSV file,azimuth_deg,elevation_deg for frames without labels."),
+    matches_dir: Optional[Path] = typer.Option(None, "--matches-dir", help="Write one match picture per pair here."),
+    tile: int = typer.Option(1024, help="Compositing tile size in pixels (memory grows with its square)."),
+    working_size: int = typer.Option(1024, "--working-size", help="Longest side (px) an overlap is matched at."),
+    min_inliers: int = typer.Option(25, "--min-inliers", help="Reject pairs with fewer inliers."),
+    refine_passes: int = typer.Option(2, "--refine-passes", help="Rounds of full-resolution matching per "
+                                      "pair, each after warping by the last fit (1 = faster, less precise)."),
+    dense_retry: bool = typer.Option(True, "--dense-retry/--no-dense-retry", help="Match a pair short of "
+                                     "inliers again with the learned matcher on its coarse grid at 4 half-cell "
+                                     "shifts, two-way, filtered (as match --grid-shifts 4 --two-way-fine "
+                                     "--max-fine-std 0.7)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
+) -> None:
+    """Register frames across sun angles and write a seamless georeferenced mosaic (COG), with
+    <out>.report.json and <out>.preview.png beside it."""
+    from dataclasses import replace
+
+    from nacmosaic.build import BuildConfig, build_mosaic
+    from nacmosaic.compose import ComposeConfig
+    from nacbase.errors import InputError
+    from nacmosaic.geometry import RegistrationConfig
+
+    if tile < 64:
+        raise InputError(f"--tile {tile}: must be at least 64 pixels")
+    if working_size < 64:
+        raise InputError(f"--working-size {working_size}: must be at least 64 pixels")
+    config = BuildConfig(
+        crs=crs, res=res, search_margin_m=search_margin, matcher=matcher, anchor=anchor, reference=reference,
+        require_connected=require_connected, tone=tone, sun_csv=sun, matches_dir=matches_dir,
+        overwrite=overwrite,
+        registration=replace(RegistrationConfig(), model=model, working_size=working_size,
+                             min_inliers=min_inliers, refine_passes=refine_passes,
+                             dense_retry=dense_retry),
+        compose=replace(ComposeConfig(), blend=blend, tile=tile),
+    )
+    report = build_mosaic(frames, output, config)
+    n_ok = sum(1 for f in report["frames"] if f["status"] == "registered")
+    typer.echo(f"{output}: {report['grid']['width']} x {report['grid']['height']} px, "
+               f"{n_ok}/{len(report['frames'])} frames registered with {report['matcher']}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add this group's commands to the root app."""
+    app.command("build")(build_cmd)

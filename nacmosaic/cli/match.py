@@ -1,0 +1,81 @@
+"""CLI commands of the match stage: ``match`` (two images -> correspondences CSV) and ``explain``
+(where the coarse transformer looks). ``explain`` needs the training extras (torch) and imports
+them lazily."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from nacbase.errors import InputError
+
+
+def _parse_point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--point {text!r}: expected X,Y in pixels (e.g. 320,240)") from None
+    return x, y
+
+
+def match_cmd(
+    image0: Path = typer.Argument(..., help="First raster (GeoTIFF, PNG, ISIS3 ... anything rasterio reads)."),
+    image1: Path = typer.Argument(..., help="Second raster."),
+    output: Path = typer.Option(..., "--output", "-o", help="CSV of x0,y0,x1,y1,confidence (full-resolution "
+                                "pixels, (0,0) = centre of the top-left pixel)."),
+    matcher: str = typer.Option("loftr", "--matcher", help="loftr (bundled model), sift, or onnx:PATH."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Exported LoFTR model (manifest .json or "
+                                         "its .onnx graph) instead of the bundled one."),
+    max_size: int = typer.Option(1024, "--max-size", help="Longest working side in pixels."),
+    band: Optional[int] = typer.Option(None, "--band", help="Band to match (1-based) for multi-band files."),
+    threshold: Optional[float] = typer.Option(None, "--threshold", help="LoFTR coarse confidence threshold."),
+    two_way_fine: bool = typer.Option(False, "--two-way-fine", help="LoFTR: refine each match both ways and "
+                                      "average the two by inverse variance (lower random error per match, "
+                                      "same bias; fine stage runs twice)."),
+    max_fine_std: Optional[float] = typer.Option(None, "--max-fine-std", help="LoFTR: drop the matches whose "
+                                                 "fine heat map is flatter than this std (half-window units; "
+                                                 "0.9 raises RA-1 by 2-4 points for 4-7 % fewer matches, "
+                                                 "0.7 suits --grid-shifts 4; 1.41 = flat)."),
+    grid_shifts: int = typer.Option(1, "--grid-shifts", help="LoFTR: match on the coarse grid at 1, 2 or 4 "
+                                    "half-cell shifts and pool the matches (4 = a 4 px grid: about four "
+                                    "times the matches and the time; for dark pairs short of matches)."),
+    coherent: bool = typer.Option(True, "--coherent/--all-matches", help="Keep only the matches whose "
+                                  "displacement at least 8 of their 16 nearest matches share (default; "
+                                  "times the grid shifts), or every match the matcher returns."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a side-by-side match picture (PNG)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+) -> None:
+    """Match two images and write their correspondences as CSV."""
+    from nacmosaic.match.files import match_files
+
+    match_files(image0, image1, output, matcher=matcher, model=model, max_size=max_size, band=band,
+                plot=plot, overwrite=overwrite, threshold=threshold, two_way_fine=two_way_fine,
+                max_fine_std=max_fine_std, coherent=coherent, grid_shifts=grid_shifts)
+
+
+def explain_cmd(
+    image0: Path = typer.Argument(..., help="Query image A."),
+    image1: Path = typer.Argument(..., help="Image B."),
+    point: str = typer.Option(..., "--point", help="Query point X,Y in A (full-resolution pixels)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Attention picture (PNG)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Torch checkpoint: shows the "
+                                              "last cross-attention layer's weights and the confidence row."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Without --checkpoint: exported model whose "
+                                         "confidence row is shown (default: the bundled model)."),
+    max_size: int = typer.Option(1024, "--max-size", help="Longest working side in pixels (as in match)."),
+    top: int = typer.Option(50, "--top", help="Number of strongest locations to mark."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing picture."),
+) -> None:
+    """Show where the coarse transformer looks in B for one point of A."""
+    from training.explain import explain
+
+    explain(image0, image1, _parse_point(point), output, checkpoint=checkpoint, model_path=model,
+            max_size=max_size, top=top, overwrite=overwrite)
+
+
+def register(app: typer.Typer) -> None:
+    """Add this group's commands to the root app."""
+    app.command("match")(match_cmd)
+    app.command("explain")(explain_cmd)
