@@ -95,7 +95,7 @@ def build(method: str, args) -> tuple[object, str]:
         return (LoftrOnnxMatcher(args.onnx, max_size=640, threshold=threshold),
                 f"ONNX Runtime {config} ({label})")
     model, threshold = _torch_model(config, checkpoint)
-    from training.evaluate import TorchLoftrMatcher
+    from training.evaluation.torch_matcher import TorchLoftrMatcher
 
     return TorchLoftrMatcher(model, max_size=640, threshold=threshold), f"torch fp32 {config} ({label})"
 

@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=2.0, help="noise std on image1 in the noise case (DN of 255)")
     args = ap.parse_args(argv)
     from synth.dem import generate_dem
-    from training.evaluate import make_matcher
+    from training.evaluation.specs import make_matcher
 
     dem = generate_dem((args.size + 64, args.size + 64), pixel_size=10.0, seed=args.dem_seed, config="highlands")
     heights = dem.heights

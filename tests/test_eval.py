@@ -14,7 +14,11 @@ pytest.importorskip("torch")
 from nacbase.errors import InputError, OutputError  # noqa: E402
 from nacmosaic.match.base import Matches, register_matcher  # noqa: E402
 from synth.dataset import MANIFEST, append_manifest, make_meta, write_meta, write_png  # noqa: E402
-from training.evaluate import EvalConfig, aggregate, bin_angle, evaluate, lit_shared_cells, make_matcher  # noqa: E402
+from training.evaluation.aggregate import aggregate  # noqa: E402
+from training.evaluation.config import EvalConfig  # noqa: E402
+from training.evaluation.metrics import bin_angle, lit_shared_cells  # noqa: E402
+from training.evaluation.run import evaluate  # noqa: E402
+from training.evaluation.specs import make_matcher  # noqa: E402
 
 H, W = 64, 80
 
@@ -99,7 +103,7 @@ def _ortho_sample(shadow0, shadow1, offset):
 
 
 def test_meets_target_needs_all_three_thresholds():
-    from training.evaluate import meets_target
+    from training.evaluation.aggregate import meets_target
 
     good = {"ra5": 80.0, "matches_per_pair": 300.0, "ra1": 50.0}
     assert meets_target(good)
@@ -126,7 +130,7 @@ def test_lit_shared_cells_counts_cells_lit_in_both_images():
 
 
 def test_registration_error_places_image1_as_build_would():
-    from training.evaluate import registration_error
+    from training.evaluation.metrics import registration_error
 
     sample = _ortho_sample(np.zeros((H, W), bool), np.zeros((H, W), bool), (5, -3))
     xs, ys = np.meshgrid(np.linspace(4, W - 5, 8), np.linspace(4, H - 5, 6))
@@ -147,7 +151,7 @@ def test_registration_error_places_image1_as_build_would():
 
 def test_registration_error_does_not_tilt_a_frame_on_a_small_patch_of_matches():
     from nacmosaic.geometry import apply, estimate
-    from training.evaluate import REGISTRATION_GRID, registration_error
+    from training.evaluation.metrics import REGISTRATION_GRID, registration_error
 
     # 60 matches bunched in a 10 x 10 px patch, each off by up to 0.3 px: a free homography fitted
     # to them extrapolates to pixels of error at the far corners; build's placement does not
@@ -164,7 +168,7 @@ def test_registration_error_does_not_tilt_a_frame_on_a_small_patch_of_matches():
 
 
 def test_registered_share_counts_failed_fits_and_skips_unmeasured_pairs():
-    from training.evaluate import PairResult
+    from training.evaluation.results import PairResult
 
     def pair(index, error, kind_set="ortho"):
         return PairResult(kind_set, "m", index, 180.0, 0.0, 10, 5, 8, 0.5, 0.1, 40, error)
@@ -303,7 +307,7 @@ def test_sharp_spec_drops_the_matches_with_a_flat_fine_heat_map(tiny_dataset, tm
 
     from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, prepare_pair
     from training.checkpoint import save_checkpoint
-    from training.evaluate import matcher_fingerprint
+    from training.evaluation.specs import matcher_fingerprint
     from training.model import build_model
     from synth.dataset import load_dataset
 
@@ -387,9 +391,10 @@ def test_resume_reuses_the_pairs_an_interrupted_eval_finished(tiny_dataset, tmp_
 def test_journal_reuses_ortho_lines_only_under_the_same_placement(tmp_path, monkeypatch):
     from dataclasses import replace
 
-    from training import evaluate as ev
+    from training.evaluation import journal as ev
+    from training.evaluation.results import PairResult
 
-    pair = ev.PairResult("s", "m", 0, 90.0, 1.0, 10, 5, 8, 0.5, 0.1, 40, 0.3)
+    pair = PairResult("s", "m", 0, 90.0, 1.0, 10, 5, 8, 0.5, 0.1, 40, 0.3)
     journal = ev.ResultsJournal(tmp_path / "results.jsonl", EvalConfig())
     for kind in ("ortho", "perspective"):
         journal.record(tmp_path / kind, "fp", replace(pair, set=kind), [], kind)
@@ -405,7 +410,7 @@ def test_journal_reuses_ortho_lines_only_under_the_same_placement(tmp_path, monk
 
 def test_coherent_suffix_wraps_any_matcher_and_keys_its_own_results():
     from nacmosaic.match.coherence import CoherentMatcher
-    from training.evaluate import matcher_fingerprint, matcher_label, split_spec
+    from training.evaluation.specs import matcher_fingerprint, matcher_label, split_spec
 
     both = frozenset({"+2way", "+coherent"})
     assert split_spec("loftr+coherent+2way") == ("loftr", both) == split_spec("loftr+2way+coherent")
@@ -425,7 +430,8 @@ def test_dense_spec_shifts_the_grid_and_scales_the_coherence_filter(tiny_dataset
     from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD
     from training.checkpoint import save_checkpoint
     from synth.dataset import load_dataset
-    from training.evaluate import DENSE_GRID_SHIFTS, matcher_fingerprint, matcher_label
+    from nacmosaic.match.loftr import DENSE_GRID_SHIFTS
+    from training.evaluation.specs import matcher_fingerprint, matcher_label
     from training.model import build_model
 
     torch.manual_seed(0)

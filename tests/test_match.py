@@ -302,7 +302,7 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     matches (its forward() selection and coordinates) on a sample pair."""
     torch = pytest.importorskip("torch")
     from training.checkpoint import save_checkpoint
-    from training.evaluate import TorchLoftrMatcher
+    from training.evaluation.torch_matcher import TorchLoftrMatcher
     from training.export import export_onnx
     from training.model import build_model, coarse_matches
 

@@ -42,7 +42,8 @@ def eval_cmd(
 ) -> None:
     """RA-1 / RA-5 / match count / time / pairs registered within 1 and 5 px per (azimuth, elevation)
     difference cell, per matcher."""
-    from training.evaluate import EvalConfig, evaluate
+    from training.evaluation.config import EvalConfig
+    from training.evaluation.run import evaluate
 
     evaluate(data, matcher, output, EvalConfig(max_pairs=max_pairs, max_size=max_size, az_bin_deg=az_bin,
                                                el_bin_deg=el_bin, sweep=_parse_floors(sweep)),
