@@ -25,26 +25,29 @@ def main() -> None:
     parser.add_argument("--split", action="store_true", help="also time the stages separately")
     args = parser.parse_args()
 
-    from synth import dem as demmod
+    from synth.craters import sample_craters, stamp_craters
+    from synth.dem import generate_dem
+    from synth.dem_config import get_config
+    from synth.relief import fractal_relief
 
-    cfg = demmod.get_config(args.preset)
+    cfg = get_config(args.preset)
     print(f"preset={args.preset} pixel_size={args.pixel_size} m cpus={os.cpu_count()}")
     for n in args.sizes:
         shape = (n, n)
         w0, c0 = time.perf_counter(), time.process_time()
-        dem = demmod.generate_dem(shape, args.pixel_size, seed=args.seed, config=cfg)
+        dem = generate_dem(shape, args.pixel_size, seed=args.seed, config=cfg)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        cat = demmod.sample_craters(shape, args.pixel_size, np.random.default_rng(args.seed), cfg)
+        cat = sample_craters(shape, args.pixel_size, np.random.default_rng(args.seed), cfg)
         print(f"{n}x{n}: generate_dem wall {wall:.2f} s, cpu {cpu:.2f} s | ~{len(cat)} craters | "
               f"height range {float(np.ptp(dem.heights)):.0f} m", flush=True)
         if args.split:
             rng = np.random.default_rng(args.seed)
             w0 = time.perf_counter()
-            demmod.fractal_relief(shape, args.pixel_size, rng, cfg)
+            fractal_relief(shape, args.pixel_size, rng, cfg)
             t_relief = time.perf_counter() - w0
             h = np.zeros(shape, np.float32)
             w0 = time.perf_counter()
-            demmod.stamp_craters(h, cat, args.pixel_size, cfg)
+            stamp_craters(h, cat, args.pixel_size, cfg)
             t_craters = time.perf_counter() - w0
             print(f"    relief {t_relief:.2f} s, crater stamping {t_craters:.2f} s (wall)", flush=True)
 

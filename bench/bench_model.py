@@ -19,6 +19,12 @@ from training.losses import LossConfig, loftr_loss
 from training.model import build_model, count_parameters
 from training.supervision import coarse_targets, fine_targets, translation_mapping
 
+#: (height, width) of the inference pair, a typical matching tile
+INFERENCE_HW = (480, 640)
+#: (dx, dy) pixels between the two images of a training-step pair: not a whole number of coarse
+#: cells, so the fine stage has work to do
+TRAIN_SHIFT_PX = (13.0, -7.0)
+
 
 def _pair(b: int, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
@@ -27,7 +33,7 @@ def _pair(b: int, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 def bench_inference(name: str, repeat: int) -> None:
     model = build_model(name).eval()
-    im0, im1 = _pair(1, 480, 640)
+    im0, im1 = _pair(1, *INFERENCE_HW)
     with torch.no_grad():
         with FlopCounterMode(display=False) as fc:
             model.forward_coarse(im0, im1)
@@ -38,7 +44,8 @@ def bench_inference(name: str, repeat: int) -> None:
             t = time.perf_counter()
             out = model(im0, im1, threshold=0.0)
             times.append(time.perf_counter() - t)
-    print(f"{name}: params {count_parameters(model) / 1e6:.3f} M, coarse-stage {gflop:.1f} GFLOP/pair 640x480, "
+    size = f"{INFERENCE_HW[1]}x{INFERENCE_HW[0]}"
+    print(f"{name}: params {count_parameters(model) / 1e6:.3f} M, coarse-stage {gflop:.1f} GFLOP/pair {size}, "
           f"inference {min(times):.3f} s/pair (min of {repeat}; {len(out['points0'])} matches)")
 
 
@@ -46,7 +53,7 @@ def bench_train_step(name: str, crop: int, batch: int, repeat: int) -> None:
     model = build_model(name).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     im0, im1 = _pair(batch, crop, crop)
-    shift = torch.tensor([[13.0, -7.0]]).repeat(batch, 1)
+    shift = torch.tensor([TRAIN_SHIFT_PX]).repeat(batch, 1)
     mapping = translation_mapping(shift)
     valid = torch.ones(batch, crop, crop, dtype=torch.bool)
     cfg = LossConfig()

@@ -55,7 +55,9 @@ def main() -> None:
         frac = render_ortho(h, 10.0, sun).shadow.mean()
         print(f"{n:>4}^2    {tr[0]:6.2f} / {tr[1]:5.2f}   {ts[0]:5.2f} / {ts[1]:5.2f}   {frac:6.2f}")
     if not args.no_perspective:
-        from synth.perspective import PinholeCamera, nadir_position, raycast, render_perspective
+        from synth.camera import PinholeCamera
+        from synth.perspective import render_perspective
+        from synth.raycast import nadir_position, raycast
         h = terrain(1024, seed=1)
         for pitch in (0.0, 30.0):
             pos = nadir_position(h, 10.0, 5120.0, -5120.0)

@@ -19,11 +19,22 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from nacmosaic.geometry import apply, check_model, fit
+from nacmosaic.transforms import apply, check_model, fit
 
 log = logging.getLogger(__name__)
 
 _N_PARAMS = {"translation": 2, "similarity": 4, "affine": 6, "homography": 8}
+#: a pair counts as at most this many correspondences (its residuals are down-weighted beyond),
+#: so one densely matched pair cannot outvote the rest of the graph
+PAIR_WEIGHT_POINTS = 200.0
+#: cap on the solver's function evaluations, bounding its work on a large graph
+MAX_SOLVER_EVALUATIONS = 200
+#: pairs with fewer correspondences than this do not seed the starting point (a homography needs 4)
+MIN_CHAIN_POINTS = 4
+#: weight of the gain-1 condition on a fixed frame against one overlap's log-brightness ratio
+FIXED_GAIN_WEIGHT = 10.0
+#: the translation parameters of each model: the regularisation leaves them free
+_TRANSLATION_PARAMS = {"translation": [0, 1], "similarity": [2, 3], "affine": [4, 5], "homography": [4, 5]}
 
 
 @dataclass(frozen=True)
@@ -44,6 +55,14 @@ class Adjustment:
     transforms: list
     pair_rms: list
     message: str
+
+
+def frame_normalisation(bbox: tuple[float, float, float, float]) -> tuple[np.ndarray, float]:
+    """How the adjustment normalises a frame's parameters: about the centre of its bbox (x, y
+    pixel-centre coordinates) by half its longer side (pixels); ``bbox`` is (x0, y0, x1, y1) in
+    pixel-edge coordinates, e.g. (0, 0, W, H) for a W x H image."""
+    x0, y0, x1, y1 = bbox
+    return np.array([(x0 + x1) / 2 - 0.5, (y0 + y1) / 2 - 0.5]), max(x1 - x0, y1 - y0) / 2
 
 
 def _norm(centre: np.ndarray, scale: float) -> np.ndarray:
@@ -95,16 +114,10 @@ def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: 
     free = [f for f in involved if f not in fixed]
     index = {f: n for n, f in enumerate(free)}
     norms = {f: _norm(np.asarray(centres[f], float), float(scales[f])) for f in involved}
-    initial = _initial(constraints, model, fixed, involved)
-
-    theta0 = np.zeros(len(free) * k)
-    for f in free:
-        h0 = initial.get(f, np.eye(3))
-        theta0[index[f] * k:(index[f] + 1) * k] = _params(norms[f] @ h0 @ np.linalg.inv(norms[f]), model)
-
-    weights = [np.sqrt(min(1.0, 200.0 / max(len(c.points_i), 1))) for c in constraints]
+    theta0 = _start(constraints, model, fixed, involved, free, index, norms)
+    weights = [np.sqrt(min(1.0, PAIR_WEIGHT_POINTS / max(len(c.points_i), 1))) for c in constraints]
     reg_mask = np.ones(k, bool)
-    reg_mask[{"translation": [0, 1], "similarity": [2, 3], "affine": [4, 5], "homography": [4, 5]}[model]] = False
+    reg_mask[_TRANSLATION_PARAMS[model]] = False
 
     def transforms(theta: np.ndarray) -> dict:
         out = {f: np.asarray(h, float) for f, h in fixed.items()}
@@ -125,24 +138,39 @@ def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: 
     if free and constraints:
         sparsity = _sparsity(constraints, free, index, k, int(reg_mask.sum()))
         sol = least_squares(fun, theta0, jac_sparsity=sparsity, loss="soft_l1", f_scale=loss_scale_px,
-                            x_scale="jac", method="trf", max_nfev=200)
+                            x_scale="jac", method="trf", max_nfev=MAX_SOLVER_EVALUATIONS)
         theta, message = sol.x, sol.message
     else:
         theta, message = theta0, "nothing to solve"
     hs = transforms(theta)
-    out = [hs.get(f) for f in range(n_frames)]
+    return Adjustment([hs.get(f) for f in range(n_frames)], _pair_rms(hs, constraints), str(message))
+
+
+def _pair_rms(hs: Mapping[int, np.ndarray], constraints: Sequence[Constraint]) -> list[float]:
+    """RMS distance (pixels) between each constraint's points once both frames are corrected."""
     rms = []
     for c in constraints:
         r = np.linalg.norm(apply(hs[c.i], c.points_i) - apply(hs[c.j], c.points_j), axis=1)
         rms.append(float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan"))
-    return Adjustment(out, rms, str(message))
+    return rms
+
+
+def _start(constraints, model, fixed, involved, free, index, norms) -> np.ndarray:
+    """The solver's starting parameters (free frames in order) from :func:`_initial`."""
+    k = _N_PARAMS[model]
+    initial = _initial(constraints, model, fixed, involved)
+    theta0 = np.zeros(len(free) * k)
+    for f in free:
+        h0 = initial.get(f, np.eye(3))
+        theta0[index[f] * k:(index[f] + 1) * k] = _params(norms[f] @ h0 @ np.linalg.inv(norms[f]), model)
+    return theta0
 
 
 def _initial(constraints, model, fixed, involved) -> dict:
     """Chain pairwise fits outward from the fixed frames (breadth first) for a starting point."""
     adj: dict[int, list] = {f: [] for f in involved}
     for c in constraints:
-        if len(c.points_i) >= 4:
+        if len(c.points_i) >= MIN_CHAIN_POINTS:
             m = fit(c.points_i, c.points_j, model)  # i -> j
             adj[c.i].append((c.j, np.linalg.inv(m)))
             adj[c.j].append((c.i, m))
@@ -197,6 +225,6 @@ def solve_gains(n_frames: int, pair_means: Sequence[tuple[int, int, float, float
     for r, (i, j, v) in enumerate(rows):
         a[r, i], a[r, j], b[r] = 1.0, -1.0, v
     for r, f in enumerate(fixed, start=len(rows)):
-        a[r, f] = 10.0
+        a[r, f] = FIXED_GAIN_WEIGHT
     sol, *_ = np.linalg.lstsq(a, b, rcond=None)
     return np.exp(sol)

@@ -15,7 +15,7 @@ from typing import Callable, Protocol, Sequence
 import cv2
 import numpy as np
 
-from nacbase.errors import InputError
+from nacbase.errors import ParameterError
 
 
 class Blender(Protocol):
@@ -26,6 +26,13 @@ class Blender(Protocol):
 
 
 BLENDERS: dict[str, Callable[[], Blender]] = {}
+
+#: multiband halo in units of its coarsest pixel (2**levels): the pyramid filters reach this far
+MULTIBAND_HALO_CELLS = 4
+#: guards divisions by a pyramid weight that vanishes away from every seam
+_MIN_NORM = 1e-6
+#: a push-pull mask weight this close to 1 counts as fully valid
+_FULL_WEIGHT = 0.999
 
 
 def register_blender(name: str):
@@ -39,9 +46,9 @@ def register_blender(name: str):
 
 
 def get_blender(name: str, **options) -> Blender:
-    """The blender called ``name`` (``--blend``)."""
+    """The blender registered as ``name``, made with ``options``."""
     if name not in BLENDERS:
-        raise InputError(f"--blend {name!r}: choose one of {', '.join(sorted(BLENDERS))}")
+        raise ParameterError("blend", f"{name!r}: choose one of {', '.join(sorted(BLENDERS))}")
     return BLENDERS[name](**options)
 
 
@@ -90,7 +97,7 @@ class Multiband:
     def __init__(self, levels: int = 5) -> None:
         self.levels = int(levels)
         self.align = 2 ** self.levels
-        self.halo = 4 * 2 ** self.levels
+        self.halo = MULTIBAND_HALO_CELLS * 2 ** self.levels
 
     def __call__(self, values, weights):
         if not values:
@@ -116,7 +123,7 @@ class Multiband:
                 norm[lvl] += gauss[lvl]
         if acc is None:
             return np.zeros(shape, np.float32), valid
-        bands = [a / np.maximum(n, 1e-6) for a, n in zip(acc, norm)]
+        bands = [a / np.maximum(n, _MIN_NORM) for a, n in zip(acc, norm)]
         out = collapse(bands)
         return np.where(valid, out, 0.0).astype(np.float32), valid
 
@@ -163,11 +170,11 @@ def fill_invalid(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     while min(stack[-1][0].shape) > 2 and stack[-1][1].min() == 0:
         sv, sm = stack[-1]
         stack.append((_down(sv * sm), _down(sm)))
-        stack[-1] = (stack[-1][0] / np.maximum(stack[-1][1], 1e-6), stack[-1][1])
+        stack[-1] = (stack[-1][0] / np.maximum(stack[-1][1], _MIN_NORM), stack[-1][1])
     out = stack[-1][0]
     for sv, sm in reversed(stack[:-1]):
         up = _up(out, sv.shape)
-        out = np.where(sm > 0, np.where(sm >= 0.999, sv, sm * sv + (1 - sm) * up), up)
+        out = np.where(sm > 0, np.where(sm >= _FULL_WEIGHT, sv, sm * sv + (1 - sm) * up), up)
     return np.where(valid, values, out).astype(np.float32)
 
 

@@ -22,15 +22,31 @@ import rasterio.shutil
 from rasterio.errors import RasterioError
 from rasterio.windows import Window
 
-from nacmosaic.blend import get_blender
-from nacbase.errors import OutputError
-from nacmosaic.frames import Frame
-from nacmosaic.geometry import apply, warp_to_grid
-from nacmosaic.overlap import MosaicGrid, frame_edge_points, frame_to_map
+from nacbase.atomic import atomic_output
+from nacbase.errors import OutputError, ParameterError
 from nacbase.progress import track
 from nacbase.rasters import open_raster
+from nacmosaic.blend import get_blender
+from nacmosaic.frames import Frame, FrameStats
+from nacmosaic.grid import EDGE_TOLERANCE_PX, MosaicGrid, frame_edge_points, frame_to_grid
+from nacmosaic.transforms import apply, shift_matrix
+from nacmosaic.warp import warp_to_grid
 
 log = logging.getLogger(__name__)
+
+#: the smallest compositing tile (pixels): below it the halo dominates the work
+MIN_TILE = 64
+#: block side (pixels) of the working GeoTIFF and of the COG
+BLOCK_PX = 512
+#: halo beyond the edge ramp (pixels), so the distance transform sees past the ramp
+RAMP_HALO_PX = 4
+#: box blur (pixels) smoothing the lit mask before it weights pixels, so seams avoid shadow areas
+LIT_BLUR_PX = 9
+#: weight of the uncapped edge distance (up to ``TIE_BREAK_RAMPS`` ramps) that breaks ties mid-overlap
+TIE_BREAK_WEIGHT = 1e-3
+TIE_BREAK_RAMPS = 4
+#: smallest weight of a valid pixel, so a valid pixel always beats an invalid one
+MIN_VALID_WEIGHT = 1e-6
 
 
 @dataclass(frozen=True)
@@ -45,6 +61,12 @@ class ComposeConfig:
     shadow_weight: float = 0.05
     levels: int = 5
 
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` for an unknown blend or a tile under :data:`MIN_TILE`."""
+        if self.tile < MIN_TILE:
+            raise ParameterError("tile", f"{self.tile}: must be at least {MIN_TILE} pixels")
+        get_blender(self.blend)
+
 
 @dataclass(frozen=True)
 class Placement:
@@ -58,33 +80,72 @@ class Placement:
     bbox: tuple[float, float, float, float]
 
 
+@dataclass(frozen=True)
+class WrittenMosaic:
+    """The written mosaic's grid, its offset (whole pixels, x and y) in the working grid, and the
+    compositing counts (tiles, dtype, nodata)."""
+
+    grid: MosaicGrid
+    offset: tuple[int, int]
+    counts: dict
+
+
+def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transforms, gains, grid: MosaicGrid,
+                 output: Path, config: ComposeConfig, workdir: Path) -> WrittenMosaic:
+    """Composite every placed frame (``transforms``: corrections in working-grid pixels, None =
+    left out) into ``output`` (COG, written atomically; the tiles stream through ``workdir``)."""
+    keep = [k for k, h in enumerate(transforms) if h is not None and k < len(frames)]
+    bboxes = {k: corrected_bbox(frames[k], grid, transforms[k]) for k in keep}
+    out_grid, c0, r0 = output_grid(grid, list(bboxes.values()))
+    to_out, from_out = shift_matrix(-c0, -r0), shift_matrix(c0, r0)
+    placements = []
+    for k in keep:
+        pull = to_out @ np.linalg.inv(transforms[k]) @ from_out
+        b = bboxes[k]
+        placements.append(Placement(frames[k], pull, float(gains[k]), stats[k].shadow_level,
+                                    (b[0] - c0, b[1] - r0, b[2] - c0, b[3] - r0)))
+    dtype, nodata = output_dtype([frames[k] for k in keep])
+    tmp = workdir / "mosaic.tiles.tif"
+    counts = compose(placements, out_grid, tmp, dtype, nodata, config)
+    with atomic_output(output) as final_tmp:
+        write_cog(tmp, final_tmp)
+    tmp.unlink(missing_ok=True)
+    counts.update(dtype=dtype, nodata=nodata)
+    return WrittenMosaic(out_grid, (c0, r0), counts)
+
+
+def output_dtype(frames: Sequence[Frame]) -> tuple[str, float]:
+    """The mosaic's dtype (the frames' common one, else float32) and nodata (the first frame's,
+    else NaN for floats and 0 for integers)."""
+    dtypes = {f.dtype for f in frames}
+    dtype = dtypes.pop() if len(dtypes) == 1 else "float32"
+    first = frames[0]
+    if np.dtype(dtype).kind == "f":
+        return dtype, first.nodata if first.nodata is not None else float("nan")
+    return dtype, first.nodata if first.nodata is not None else 0
+
+
 def corrected_bbox(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -> tuple[float, float, float, float]:
     """Bounds (grid pixel-edge coordinates) of a frame after its correction."""
-    m = frame_to_map(frame, frame_edge_points(frame), grid.crs)
-    gx, gy = grid.map_to_pixel(m[:, 0], m[:, 1])
-    p = apply(correction, np.stack([gx, gy], 1))
+    p = apply(correction, frame_to_grid(frame, grid, frame_edge_points(frame)))
     return float(p[:, 0].min() + 0.5), float(p[:, 1].min() + 0.5), float(p[:, 0].max() + 0.5), float(p[:, 1].max() + 0.5)
 
 
 def output_grid(grid: MosaicGrid, bboxes: Sequence[tuple[float, float, float, float]]) -> tuple[MosaicGrid, int, int]:
     """The whole-pixel window of ``grid`` covering every bbox: ``(subgrid, col_off, row_off)``."""
     # The tolerance keeps round-off (1e-9 px past an edge) from adding a row or column.
-    x0 = math.floor(min(b[0] for b in bboxes) + 1e-6)
-    y0 = math.floor(min(b[1] for b in bboxes) + 1e-6)
-    x1 = math.ceil(max(b[2] for b in bboxes) - 1e-6)
-    y1 = math.ceil(max(b[3] for b in bboxes) - 1e-6)
+    x0 = math.floor(min(b[0] for b in bboxes) + EDGE_TOLERANCE_PX)
+    y0 = math.floor(min(b[1] for b in bboxes) + EDGE_TOLERANCE_PX)
+    x1 = math.ceil(max(b[2] for b in bboxes) - EDGE_TOLERANCE_PX)
+    y1 = math.ceil(max(b[3] for b in bboxes) - EDGE_TOLERANCE_PX)
     return grid.subgrid(x0, y0, x1 - x0, y1 - y0), x0, y0
-
-
-def shift_matrix(dx: float, dy: float) -> np.ndarray:
-    return np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1.0]])
 
 
 def output_profile(grid: MosaicGrid, dtype: str, nodata: float) -> dict:
     """Profile of the tiled working GeoTIFF the tiles stream into."""
     return dict(driver="GTiff", width=grid.width, height=grid.height, count=1, dtype=dtype,
                 crs=grid.crs, transform=grid.transform, nodata=nodata, tiled=True,
-                blockxsize=512, blockysize=512, compress="deflate", zlevel=1, bigtiff="IF_SAFER")
+                blockxsize=BLOCK_PX, blockysize=BLOCK_PX, compress="deflate", zlevel=1, bigtiff="IF_SAFER")
 
 
 def _tiles(width: int, height: int, tile: int):
@@ -103,7 +164,7 @@ def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype:
     blender = get_blender(config.blend, **({"levels": config.levels} if config.blend == "multiband" else {}))
     ramp = float(config.edge_ramp)
     align = max(blender.align, 1)
-    halo = int(math.ceil(max(blender.halo, ramp + 4) / align) * align)
+    halo = int(math.ceil(max(blender.halo, ramp + RAMP_HALO_PX) / align) * align)
     tile = int(math.ceil(config.tile / align) * align)
     tiles = list(_tiles(grid.width, grid.height, tile))
     written = 0
@@ -139,11 +200,11 @@ def _weights(values: np.ndarray, valid: np.ndarray, shadow_level: float, ramp: f
     ``shadow_weight`` times lower in shadow; 0 where invalid."""
     dist = cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_L2, 3)
     w = np.clip(dist / ramp, 0.0, 1.0)
-    lit = cv2.blur(((values > shadow_level) & valid).astype(np.float32), (9, 9))
+    lit = cv2.blur(((values > shadow_level) & valid).astype(np.float32), (LIT_BLUR_PX, LIT_BLUR_PX))
     w = w * (shadow_weight + (1.0 - shadow_weight) * lit)
     # A tiny term from the uncapped distance breaks ties so seams fall mid-overlap.
-    w = w + 1e-3 * np.minimum(dist, 4 * ramp) / ramp
-    return np.where(valid, np.maximum(w, 1e-6), 0.0).astype(np.float32)
+    w = w + TIE_BREAK_WEIGHT * np.minimum(dist, TIE_BREAK_RAMPS * ramp) / ramp
+    return np.where(valid, np.maximum(w, MIN_VALID_WEIGHT), 0.0).astype(np.float32)
 
 
 def to_dtype(values: np.ndarray, valid: np.ndarray, dtype: str, nodata: float) -> np.ndarray:
@@ -165,7 +226,7 @@ def write_cog(src: Path, dst: Path) -> None:
     """Copy the tiled working GeoTIFF to a Cloud-Optimized GeoTIFF (deflate, 512 px blocks,
     internal overviews by averaging)."""
     try:
-        rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=512,
+        rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=BLOCK_PX,
                              overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER")
     except RasterioError as err:
         raise OutputError(f"{dst}: cannot write the COG ({err})") from None

@@ -2,20 +2,18 @@
 and read resampled windows of it, never the whole frame.
 
 Conventions (docs/conventions.md): image points are (x, y) pixels with (0, 0) the centre of the
-top-left pixel; transforms are rasterio ``Affine`` (pixel-corner based); map units are metres;
-sun azimuth is degrees clockwise from map north, elevation degrees above the horizon.
+top-left pixel; transforms are rasterio ``Affine`` (pixel-corner based); map units are metres. Sun geometry
+comes from :mod:`nacmosaic.sun`.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
 import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -29,22 +27,29 @@ from rasterio.windows import Window
 from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacbase.geo import map_to_pixel_centre
 from nacbase.rasters import open_raster
+from nacmosaic.sun import FrameSun, label_tags, read_sun_csv, sun_from_tags
 
 log = logging.getLogger(__name__)
 
-# Label keywords (ISIS3 cube labels, PDS3 labels, our GeoTIFF tags), compared case-insensitively.
-_INCIDENCE_KEYS = ("incidenceangle", "incidence_angle")
-_AZIMUTH_KEYS = ("subsolarazimuth", "sub_solar_azimuth", "subsolargroundazimuth", "solar_azimuth")
-
-
-@dataclass(frozen=True)
-class Sun:
-    """Sun direction for a frame: degrees clockwise from map north, degrees above the horizon.
-    ``source`` says where it came from (``label``, ``sidecar``)."""
-
-    azimuth_deg: float
-    elevation_deg: float
-    source: str = "label"
+#: smallest usable raster side (pixels): bilinear sampling needs two pixels each way
+MIN_FRAME_SIDE = 2
+#: source pixels read around the sampled points: the bilinear neighbours plus rounding
+READ_PAD_PX = 2
+#: read the source decimated (area average) above this many source pixels per output pixel
+DECIMATED_READ_STEP = 1.5
+#: remap coordinate given to non-finite sample points: outside any buffer, so they read invalid
+_OUTSIDE = -10.0
+#: an output pixel is valid when its interpolated mask weight is this close to 1 (all neighbours valid)
+FULL_MASK_WEIGHT = 0.999
+#: frame statistics are read decimated to at most this many pixels a side
+STATS_MAX_SIDE = 512
+#: the shadow level sits this share of the p1-p99 brightness range above p1
+SHADOW_LEVEL_FRACTION = 0.06
+#: two projected CRSs count as the same when sample points within this distance of the origin (m)...
+CRS_PROBE_EXTENT_M = 1e5
+CRS_PROBE_POINTS = 5
+#: ...map to themselves within this tolerance (m)
+CRS_PROBE_TOLERANCE_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -64,7 +69,7 @@ class Frame:
     height: int
     dtype: str
     nodata: float | None
-    sun: Sun | None
+    sun: FrameSun | None
     georeferenced: bool
 
     @property
@@ -78,7 +83,7 @@ class Frame:
         return math.sqrt(abs(t.a * t.e - t.b * t.d))
 
 
-def open_frame(path: str | os.PathLike, sun_table: Mapping[str, Sun] | None = None) -> Frame:
+def open_frame(path: str | os.PathLike, sun_table: Mapping[str, FrameSun] | None = None) -> Frame:
     """Open ``path`` as a :class:`Frame` (reads the header only).
 
     Sun geometry: the label first, else ``sun_table`` (keyed by file name or path), else None.
@@ -91,13 +96,13 @@ def open_frame(path: str | os.PathLike, sun_table: Mapping[str, Sun] | None = No
         raise UnsupportedFormatError(f"{p}: is a directory, expected a raster file")
     try:
         with open_raster(p) as ds:
-            if ds.count < 1 or ds.width < 2 or ds.height < 2:
+            if ds.count < 1 or ds.width < MIN_FRAME_SIDE or ds.height < MIN_FRAME_SIDE:
                 raise UnsupportedFormatError(f"{p}: raster has no usable band")
             crs = ds.crs
             transform = ds.transform
             georef = crs is not None and not transform.is_identity
             nodata = ds.nodata
-            sun = sun_from_tags(_all_tags(ds))
+            sun = sun_from_tags(label_tags(ds))
             frame = Frame(p, crs if georef else None, transform, ds.width, ds.height,
                           ds.dtypes[0], None if nodata is None else float(nodata), sun, georef)
     except RasterioIOError as err:
@@ -123,119 +128,11 @@ def open_frames(paths: Sequence[str | os.PathLike], sun_csv: str | os.PathLike |
     for f in frames:
         if not f.georeferenced:
             log.warning("%s has no georeferencing: placing it in the pixel frame of %s "
-                        "(registration must find its position; use a large --search-margin)",
+                        "(registration must find its position; use a large search margin)",
                         f.name, first.name)
             f = replace(f, crs=first.crs, transform=first.transform if first.georeferenced else Affine.identity())
         out.append(f)
     return out
-
-
-def read_sun_csv(path: str | os.PathLike) -> dict[str, Sun]:
-    """Read a sidecar CSV with columns ``file,azimuth_deg,elevation_deg`` (degrees)."""
-    p = Path(path)
-    try:
-        with open(p, newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as err:
-        raise InputError(f"--sun {p}: cannot read ({err.strerror})") from None
-    table: dict[str, Sun] = {}
-    for n, row in enumerate(rows, start=2):
-        try:
-            name = row["file"].strip()
-            az, el = float(row["azimuth_deg"]), float(row["elevation_deg"])
-        except (KeyError, TypeError, ValueError, AttributeError):
-            raise InputError(f"--sun {p}: line {n} needs columns file,azimuth_deg,elevation_deg") from None
-        if not 0.0 <= el <= 90.0:
-            raise InputError(f"--sun {p}: line {n}: elevation {el} outside 0-90 deg")
-        table[name] = Sun(az % 360.0, el, "sidecar")
-        table[Path(name).name] = table[name]
-    return table
-
-
-def sun_from_tags(tags: Mapping[str, object]) -> Sun | None:
-    """Find sun geometry in label keywords (nested dicts from JSON label domains allowed).
-
-    Incidence angle i gives elevation 90 - i (flat-surface approximation); the sub-solar azimuth
-    is taken as degrees clockwise from north.
-    """
-    inc = _find_key(tags, _INCIDENCE_KEYS)
-    az = _find_key(tags, _AZIMUTH_KEYS)
-    if inc is None or az is None:
-        return None
-    el = 90.0 - inc
-    if not 0.0 <= el <= 90.0:
-        return None
-    return Sun(az % 360.0, el, "label")
-
-
-def _find_key(tree: object, keys: Iterable[str]) -> float | None:
-    keys = tuple(keys)
-    if isinstance(tree, Mapping):
-        for k, v in tree.items():
-            if str(k).lower() in keys:
-                val = _as_float(v)
-                if val is not None:
-                    return val
-        for v in tree.values():
-            if isinstance(v, (Mapping, list)):
-                found = _find_key(v, keys)
-                if found is not None:
-                    return found
-    elif isinstance(tree, list):
-        for v in tree:
-            found = _find_key(v, keys)
-            if found is not None:
-                return found
-    return None
-
-
-def _as_float(v: object) -> float | None:
-    if isinstance(v, Mapping):  # ISIS JSON labels give {"value": 12.3, "unit": "DEGREE"}
-        v = v.get("value", v.get("_value"))
-    if isinstance(v, str):
-        v = v.split("<")[0].strip()
-    try:
-        out = float(v)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return None
-    return out if math.isfinite(out) else None
-
-
-def _all_tags(ds) -> dict:
-    """Every metadata item of a dataset, JSON label domains (``json:ISIS3``) parsed."""
-    tags: dict = dict(ds.tags())
-    try:
-        namespaces = ds.tag_namespaces() or []
-    except RasterioError:
-        namespaces = []
-    for ns in namespaces:
-        if ns.startswith("json:"):
-            try:
-                tags[ns] = _json_domain(ds.tags(ns=ns))
-            except (ValueError, RasterioError):
-                continue
-        elif not ns.startswith("xml:") and ns not in ("IMAGE_STRUCTURE", "DERIVED_SUBDATASETS"):
-            try:
-                tags[ns] = dict(ds.tags(ns=ns))
-            except RasterioError:
-                continue
-    return tags
-
-
-def _json_domain(raw: Mapping[str, str]) -> dict:
-    # GDAL hands a JSON label domain over as one string, which rasterio splits at its first
-    # ':' as if it were KEY:VALUE; join it back before parsing.
-    if not raw:
-        return {}
-    if len(raw) == 1:
-        key, value = next(iter(raw.items()))
-        for text in (f"{key}:{value}", value):
-            try:
-                return json.loads(text)
-            except ValueError:
-                continue
-        raise ValueError("unparsable JSON label")
-    return dict(raw)
 
 
 def _first_line(err: Exception) -> str:
@@ -249,7 +146,7 @@ def _first_line(err: Exception) -> str:
 def source_coords(frame: Frame, map_x: np.ndarray, map_y: np.ndarray, map_crs: CRS | None) -> tuple[np.ndarray, np.ndarray]:
     """Frame pixel-centre coordinates (x, y) of map points given in ``map_crs`` (metres)."""
     mx, my = np.asarray(map_x, np.float64), np.asarray(map_y, np.float64)
-    if map_crs is not None and frame.crs is not None and not _same_crs(map_crs, frame.crs):
+    if map_crs is not None and frame.crs is not None and not same_crs(map_crs, frame.crs):
         from pyproj import Transformer
 
         tr = Transformer.from_crs(map_crs.to_wkt(), frame.crs.to_wkt(), always_xy=True)
@@ -262,10 +159,10 @@ def source_coords(frame: Frame, map_x: np.ndarray, map_y: np.ndarray, map_crs: C
 _CRS_CACHE: dict[tuple[str, str], bool] = {}
 
 
-def _same_crs(a: CRS, b: CRS) -> bool:
+def same_crs(a: CRS, b: CRS) -> bool:
     """True when two CRSs give the same coordinates: equal definitions, or (as when a GeoTIFF
     spells a polar stereographic projection as an equivalent variant) identical numbers for
-    sample points within 100 km of the origin."""
+    sample points within :data:`CRS_PROBE_EXTENT_M` of the origin."""
     key = (a.to_wkt(), b.to_wkt())
     if key not in _CRS_CACHE:
         from pyproj import CRS as PCRS
@@ -275,12 +172,12 @@ def _same_crs(a: CRS, b: CRS) -> bool:
         pa, pb = PCRS.from_wkt(key[0]), PCRS.from_wkt(key[1])
         same = key[0] == key[1] or pa.equals(pb, ignore_axis_order=True)
         if not same and pa.is_projected and pb.is_projected:
-            g = np.linspace(-1e5, 1e5, 5)
+            g = np.linspace(-CRS_PROBE_EXTENT_M, CRS_PROBE_EXTENT_M, CRS_PROBE_POINTS)
             x, y = np.meshgrid(g, g)
             try:
                 tx, ty = Transformer.from_crs(pa, pb, always_xy=True).transform(x.ravel(), y.ravel())
-                same = bool(np.all(np.isfinite(tx)) and np.allclose(tx, x.ravel(), atol=1e-6)
-                            and np.allclose(ty, y.ravel(), atol=1e-6))
+                same = bool(np.all(np.isfinite(tx)) and np.allclose(tx, x.ravel(), atol=CRS_PROBE_TOLERANCE_M)
+                            and np.allclose(ty, y.ravel(), atol=CRS_PROBE_TOLERANCE_M))
             except ProjError:
                 same = False
         _CRS_CACHE[key] = same
@@ -292,8 +189,9 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     """Sample ``frame`` at frame pixel-centre coordinates ``src_x``, ``src_y`` (float arrays of
     the output shape), reading only the source window they cover.
 
-    When the output is coarser than the source (more than 1.5 source pixels per output pixel)
-    the window is read decimated with area averaging, so memory follows the output size.
+    When the output is coarser than the source (over :data:`DECIMATED_READ_STEP` source pixels
+    per output pixel) the window is read decimated with area averaging, so memory follows the
+    output size.
     Returns ``(values float32, valid bool)``; invalid pixels (nodata, outside the frame, or
     touching either under interpolation) are 0 and False.
     """
@@ -304,14 +202,14 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     inside = finite & (src_x > -1) & (src_y > -1) & (src_x < frame.width) & (src_y < frame.height)
     if not inside.any():
         return values, valid
-    x0 = max(int(math.floor(src_x[inside].min())) - 2, 0)
-    y0 = max(int(math.floor(src_y[inside].min())) - 2, 0)
-    x1 = min(int(math.ceil(src_x[inside].max())) + 3, frame.width)
-    y1 = min(int(math.ceil(src_y[inside].max())) + 3, frame.height)
+    x0 = max(int(math.floor(src_x[inside].min())) - READ_PAD_PX, 0)
+    y0 = max(int(math.floor(src_y[inside].min())) - READ_PAD_PX, 0)
+    x1 = min(int(math.ceil(src_x[inside].max())) + READ_PAD_PX + 1, frame.width)  # exclusive end
+    y1 = min(int(math.ceil(src_y[inside].max())) + READ_PAD_PX + 1, frame.height)
     win_w, win_h = x1 - x0, y1 - y0
     # Source pixels per output pixel, from the coordinate gradients.
     step = _sampling_step(src_x, src_y)
-    dec = step if step > 1.5 else 1.0
+    dec = step if step > DECIMATED_READ_STEP else 1.0
     out_w, out_h = max(int(round(win_w / dec)), 1), max(int(round(win_h / dec)), 1)
     sx, sy = win_w / out_w, win_h / out_h
     try:
@@ -325,11 +223,11 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     mask &= np.isfinite(data)
     data = np.where(mask, data, 0.0).astype(np.float32)
     # Pixel centres of the (possibly decimated) window buffer.
-    map_x = ((np.where(finite, src_x, -10.0) - x0 + 0.5) / sx - 0.5).astype(np.float32)
-    map_y = ((np.where(finite, src_y, -10.0) - y0 + 0.5) / sy - 0.5).astype(np.float32)
+    map_x = ((np.where(finite, src_x, _OUTSIDE) - x0 + 0.5) / sx - 0.5).astype(np.float32)
+    map_y = ((np.where(finite, src_y, _OUTSIDE) - y0 + 0.5) / sy - 0.5).astype(np.float32)
     values = _remap(data, map_x, map_y, interpolation)
     weight = _remap(mask.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-    valid = (weight > 0.999) & finite
+    valid = (weight > FULL_MASK_WEIGHT) & finite
     values[~valid] = 0.0
     return values, valid
 
@@ -365,11 +263,11 @@ class FrameStats:
         return self.p99 - self.p1
 
 
-def frame_stats(frame: Frame, max_side: int = 512) -> FrameStats:
+def frame_stats(frame: Frame, max_side: int = STATS_MAX_SIDE) -> FrameStats:
     """Statistics of ``frame`` from a decimated read (at most ``max_side`` pixels a side)."""
     dec = max(frame.width, frame.height) / max_side
     dec = max(dec, 1.0)
-    out_w, out_h = max(int(frame.width / dec), 2), max(int(frame.height / dec), 2)
+    out_w, out_h = max(int(frame.width / dec), MIN_FRAME_SIDE), max(int(frame.height / dec), MIN_FRAME_SIDE)
     try:
         with open_raster(frame.path) as ds:
             data = ds.read(1, out_shape=(out_h, out_w), resampling=Resampling.nearest).astype(np.float64)
@@ -380,4 +278,5 @@ def frame_stats(frame: Frame, max_side: int = 512) -> FrameStats:
     if not mask.any():
         return FrameStats(0.0, 0.0, 0.0, 0.0, 0.0)
     p1, p50, p99 = np.percentile(data[mask], [1, 50, 99])
-    return FrameStats(float(p1), float(p50), float(p99), float(mask.mean()), float(p1 + 0.06 * (p99 - p1)))
+    shadow_level = float(p1 + SHADOW_LEVEL_FRACTION * (p99 - p1))
+    return FrameStats(float(p1), float(p50), float(p99), float(mask.mean()), shadow_level)

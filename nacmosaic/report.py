@@ -1,19 +1,36 @@
-"""Build outputs besides the mosaic: ``<out>.report.json``, a preview PNG and per-pair match
-pictures. Everything is written atomically.
+"""Build outputs besides the mosaic: ``<out>.report.json`` (assembled from a :class:`BuildRecord`
+gathered along the build) and a preview PNG. Everything is written atomically.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+from affine import Affine
 from rasterio.enums import Resampling
 
 from nacbase.atomic import atomic_output
-from nacmosaic.match.base import to_uint8
 from nacbase.rasters import open_raster
+from nacmosaic.frames import Frame, FrameStats
+from nacmosaic.grid import MosaicGrid, frame_to_grid, frame_to_map
+from nacmosaic.match.base import to_uint8
+from nacmosaic.register import PairRegistration
+from nacmosaic.transforms import apply
+
+if TYPE_CHECKING:
+    from nacmosaic.build import BuildConfig
+    from nacmosaic.compose import WrittenMosaic
+    from nacmosaic.solve import Solution
+
+#: points per side of the grid over which a frame's corrected georeferencing is fitted by an Affine
+AFFINE_FIT_POINTS = 5
+#: longest side (pixels) of the preview PNG
+PREVIEW_MAX_SIDE = 1024
 
 
 def report_path(output: Path) -> Path:
@@ -51,7 +68,7 @@ def write_json(path: Path, data: dict) -> None:
         tmp.write_text(json.dumps(_clean(data), indent=2) + "\n")
 
 
-def write_preview(mosaic: Path, path: Path, max_side: int = 1024) -> None:
+def write_preview(mosaic: Path, path: Path, max_side: int = PREVIEW_MAX_SIDE) -> None:
     """A grey PNG of the mosaic (read from its overviews) at most ``max_side`` pixels a side,
     stretched by robust percentiles; nodata is transparent."""
     from PIL import Image
@@ -68,3 +85,105 @@ def write_preview(mosaic: Path, path: Path, max_side: int = 1024) -> None:
         Image.fromarray(rgba, "RGBA").save(tmp, format="PNG")
 
 
+# ---------------------------------------------------------------------------------------------
+# report.json
+
+
+@dataclass
+class BuildRecord:
+    """What ``report.json`` reports, gathered stage by stage as a build runs. ``frames`` and
+    ``stats`` are the registered frames (the inputs, then the reference map if any); ``grid`` is
+    the working grid; ``excluded`` and ``ref_index`` are indices into ``frames``."""
+
+    inputs: list[Path]
+    output: Path
+    config: "BuildConfig"
+    matcher_name: str
+    frames: list[Frame] = field(default_factory=list)
+    stats: list[FrameStats] = field(default_factory=list)
+    ref_index: int | None = None
+    grid: MosaicGrid | None = None
+    excluded: list[int] = field(default_factory=list)
+    results: list[PairRegistration] = field(default_factory=list)
+    solution: "Solution | None" = None
+    gains: np.ndarray | None = None
+    mosaic: "WrittenMosaic | None" = None
+    match_pictures: int = 0
+
+
+def build_report(record: BuildRecord, seconds: float) -> dict:
+    """The ``report.json`` content of a finished build (``seconds``: its wall time)."""
+    frames, solution, config, out_grid = record.frames, record.solution, record.config, record.mosaic.grid
+    return dict(
+        output=str(record.output), inputs=[str(p) for p in record.inputs],
+        reference=None if record.ref_index is None else str(frames[record.ref_index].path),
+        crs=None if record.grid.crs is None else record.grid.crs.to_wkt(),
+        grid=dict(transform=list(out_grid.transform)[:6], width=out_grid.width, height=out_grid.height,
+                  res_m=out_grid.res, offset_in_working_grid=list(record.mosaic.offset)),
+        matcher=record.matcher_name, model=config.registration.model, blend=config.compose.blend,
+        tone=config.tone, search_margin_m=config.search_margin_m,
+        groups=[[frames[k].name for k in g] for g in solution.groups],
+        anchors=[frames[k].name for k in solution.anchors],
+        excluded=[frames[k].name for k in record.excluded],
+        adjustment=solution.message, frames=[_frame_row(record, k) for k in range(len(record.inputs))],
+        pairs=[_pair_row(record, r) for r in record.results], compose=record.mosaic.counts,
+        match_pictures=record.match_pictures, seconds=seconds,
+    )
+
+
+def _frame_row(record: BuildRecord, k: int) -> dict:
+    """One input frame's entry: its input, then where the build placed it (or why not)."""
+    f, grid, solution = record.frames[k], record.grid, record.solution
+    row = dict(file=str(f.path), name=f.name, width=f.width, height=f.height, dtype=f.dtype,
+               georeferenced=f.georeferenced, input_transform=list(f.transform)[:6],
+               sun=None if f.sun is None else asdict(f.sun))
+    h = solution.transforms[k]
+    if h is None:
+        row.update(status="excluded", reason="overlaps no other frame")
+        return row
+    aff, dev = final_geotransform(f, grid, h)
+    shift_m = _centre_shift_m(f, grid, h)
+    total_m = float(np.hypot(*shift_m))
+    gi = {m: gi for gi, g in enumerate(solution.groups) for m in g}.get(k)
+    status = "registered" if gi is not None and len(solution.groups[gi]) > 1 else "unregistered"
+    row.update(status=status, group=gi, anchor=bool(gi is not None and solution.anchors[gi] == k),
+               correction_grid_px=h, transform=list(aff)[:6], affine_fit_max_error_px=dev,
+               shift_m=dict(east=shift_m[0], north=shift_m[1], total=total_m),
+               shift_px=dict(x=shift_m[0] / f.pixel_size, y=-shift_m[1] / f.pixel_size,
+                             total=total_m / f.pixel_size),
+               gain=float(record.gains[k]), stats=asdict(record.stats[k]))
+    return row
+
+
+def _pair_row(record: BuildRecord, r: PairRegistration) -> dict:
+    """One registered pair's entry."""
+    si, sj = record.frames[r.i].sun, record.frames[r.j].sun
+    daz = None if si is None or sj is None else abs((si.azimuth_deg - sj.azimuth_deg + 180) % 360 - 180)
+    return dict(frames=[record.frames[r.i].name, record.frames[r.j].name], accepted=r.accepted, reason=r.reason,
+                matches=r.matches, inliers=r.inliers, rms_px=r.rms,
+                rms_after_adjustment_px=record.solution.pair_rms.get((r.i, r.j)),
+                sun_azimuth_difference_deg=daz, matcher=record.matcher_name, working_decimation=r.decimation,
+                grid_shifts=r.grid_shifts)
+
+
+def _centre_shift_m(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -> np.ndarray:
+    """How far (map metres, east and north) the correction moves the frame's centre pixel."""
+    centre = np.array([[(frame.width - 1) / 2, (frame.height - 1) / 2]])
+    m0 = frame_to_map(frame, centre, grid.crs)[0]
+    g1 = apply(correction, frame_to_grid(frame, grid, centre))[0]
+    return np.array(grid.pixel_to_map(g1[0], g1[1])) - m0
+
+
+def final_geotransform(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -> tuple[Affine, float]:
+    """The frame's corrected georeferencing as the Affine best fitting it over the frame, and the
+    largest deviation (grid pixels) of that fit from the exact (possibly projective) mapping."""
+    n = AFFINE_FIT_POINTS
+    xs, ys = np.meshgrid(np.linspace(-0.5, frame.width - 0.5, n), np.linspace(-0.5, frame.height - 0.5, n))
+    corners = np.stack([xs.ravel(), ys.ravel()], 1)  # pixel-edge positions in pixel-centre coordinates
+    g = apply(correction, frame_to_grid(frame, grid, corners))
+    mx, my = grid.pixel_to_map(g[:, 0], g[:, 1])
+    a = np.hstack([corners + 0.5, np.ones((len(corners), 1))])  # Affine maps pixel-corner coordinates
+    sol, *_ = np.linalg.lstsq(a, np.stack([mx, my], 1), rcond=None)
+    aff = Affine(sol[0, 0], sol[1, 0], sol[2, 0], sol[0, 1], sol[1, 1], sol[2, 1])
+    fit = np.stack([mx, my], 1) - a @ sol
+    return aff, float(np.abs(fit).max() / grid.res)

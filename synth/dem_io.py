@@ -28,6 +28,8 @@ NODATA = float(np.finfo(np.float32).min)
 MOON_RADIUS_M = 1737400.0
 # Values within this distance (metres) of the reference radius are taken for radii, not heights.
 _RADIUS_WINDOW_M = 50000.0
+# GeoTIFF block side (pixels) of written DEMs; smaller rasters are written in strips.
+_TILE_PX = 256
 
 
 def _open(path: str):
@@ -186,8 +188,8 @@ def write_dem(dem: Dem, path: str | os.PathLike, overwrite: bool = True) -> None
     rows, cols = data.shape
     profile = dict(driver="GTiff", width=cols, height=rows, count=1, dtype="float32",
                    crs=dem.crs, transform=transform, nodata=NODATA, compress="deflate", predictor=3)
-    if rows >= 256 and cols >= 256:
-        profile.update(tiled=True, blockxsize=256, blockysize=256)
+    if rows >= _TILE_PX and cols >= _TILE_PX:
+        profile.update(tiled=True, blockxsize=_TILE_PX, blockysize=_TILE_PX)
     with atomic_output(out) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
             dst.write(data, 1)

@@ -23,13 +23,17 @@ import rasterio
 from affine import Affine
 
 from nacbase.atomic import atomic_output
-from nacbase.errors import InputError
+from nacbase.errors import ParameterError
 
 # (azimuth_deg, elevation_deg) of frames A, B, C (top row) and D, E, F (bottom row). A and D (suns
 # 180 deg apart) get the higher elevations: with D's sun at 1.5 deg from the south, their whole
 # overlap lay in one cast shadow in D, leaving nothing for any matcher to see.
 DEFAULT_SUNS = ((0.0, 5.0), (36.0, 3.0), (72.0, 1.5), (180.0, 6.0), (144.0, 2.5), (108.0, 4.0))
 NAMES = ("A", "B", "C", "D", "E", "F")
+# The georeferencing errors draw from seed + this, a stream apart from the DEM's (seed itself).
+_ERROR_SEED_OFFSET = 1000
+# GeoTIFF block side of the written frames, pixels.
+_TILE_PX = 256
 
 
 @dataclass(frozen=True)
@@ -69,10 +73,10 @@ def layout(config: NacSampleConfig) -> tuple[tuple[int, int], list[tuple[int, in
 
 def sample_errors(config: NacSampleConfig) -> list[tuple[float, float]]:
     """Per-frame georeferencing errors (dx, dy) in frame pixels, magnitudes within ``error_px``."""
-    rng = np.random.default_rng(config.seed + 1000)
+    rng = np.random.default_rng(config.seed + _ERROR_SEED_OFFSET)
     out = []
     lo, hi = config.error_px
-    for _ in range(6):
+    for _ in range(len(NAMES)):
         mag = rng.uniform(lo, hi)
         ang = rng.uniform(0, 2 * math.pi)
         out.append((round(mag * math.cos(ang), 2), round(mag * math.sin(ang), 2)))
@@ -89,8 +93,8 @@ def render_nac_samples(frames_dir: str | Path, truth_path: str | Path,
     from synth.dem import generate_dem
     from synth.render import Sun, render_ortho
 
-    if len(config.suns) != 6:
-        raise InputError(f"suns: need six (azimuth, elevation) pairs, got {len(config.suns)}")
+    if len(config.suns) != len(NAMES):
+        raise ParameterError("suns", f"must hold six (azimuth, elevation) pairs (got {len(config.suns)})")
     frames_dir, truth_path = Path(frames_dir), Path(truth_path)
     frames_dir.mkdir(parents=True, exist_ok=True)
     shape, origins = layout(config)
@@ -107,7 +111,7 @@ def render_nac_samples(frames_dir: str | Path, truth_path: str | Path,
         written_t = true_t @ Affine.translation(ex, ey)
         path = frames_dir / f"nac_{NAMES[k]}.tif"
         profile = dict(driver="GTiff", width=fw, height=fh, count=1, dtype=image.dtype.name, crs=dem.crs,
-                       transform=written_t, tiled=True, blockxsize=256, blockysize=256, compress="deflate",
+                       transform=written_t, tiled=True, blockxsize=_TILE_PX, blockysize=_TILE_PX, compress="deflate",
                        predictor=2)
         with atomic_output(path) as tmp:
             with rasterio.open(tmp, "w", **profile) as ds:

@@ -9,14 +9,14 @@ between the two windows varies.
 Pair ``i`` is drawn from its own RNG ``pair_rng(seed, i)``: observation sun, anchor sun,
 observation window, then one of the overlapping anchor windows, uniformly. image0 is the anchor
 window, image1 the observation window; point (x, y) of image0 is (x + dx, y + dy) of image1 with
-``(dx, dy) = anchor offset - observation offset`` (pixels, see :mod:`synth.dataset`).
+``(dx, dy) = anchor offset - observation offset`` (pixels, see :mod:`synth.ground_truth`).
 
 Correspondences are sampled on image0 pixel centres and dropped where either image has a *large*
-shadow: :func:`synth.dataset.masked_shadow` (shadow mask after an opening of ``shadow_opening``
+shadow: :func:`synth.ground_truth.masked_shadow` (shadow mask after an opening of ``shadow_opening``
 pixels; 0 = every shadow pixel).
 
 Training code samples pairs on the fly with :func:`render_map_stack`, :func:`anchor_window_grid`,
-:func:`overlapping_windows` and :func:`sample_correspondences`.
+:func:`overlapping_windows` and :func:`synth.ground_truth.sample_correspondences`.
 """
 
 from __future__ import annotations
@@ -30,20 +30,23 @@ from typing import Sequence
 
 import numpy as np
 
-from nacbase.errors import InputError
+from nacbase.errors import ParameterError
 from nacbase.progress import track
-from synth.dataset import (MANIFEST, append_manifest, begin_dataset, check_output_dataset,
-                           finish_dataset, make_meta, masked_shadow, pair_rng, read_manifest, read_png,
-                           sample_correspondences, sun_to_json, write_png, OrthoMapping)
+from synth.array_files import read_png, write_png
+from synth.dataset_manifest import (CORRESPONDENCE_DECIMALS, FRACTION_DECIMALS, MANIFEST, append_manifest,
+                                    make_meta, read_dataset_manifest, sun_to_json)
+from synth.dataset_writer import (CORRESPONDENCE_STREAM, begin_dataset, check_output_dataset, finish_dataset,
+                                  pair_rng)
+from synth.dem_source import resolve_dem
+from synth.ground_truth import OrthoMapping, masked_shadow, sample_correspondences
 from synth.render import Sun, render_ortho
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ANCHOR_SUNS", "OBSERVATION_SUNS", "Window", "OrthoPairConfig", "MapStack",
-           "anchor_window_grid", "overlapping_windows", "random_window", "sample_correspondences",
-           "masked_shadow", "render_map", "render_map_stack", "OrthoPairPlan", "plan_ortho_pair",
-           "cut_ortho_pair", "write_ortho_pairs", "DemSpec", "resolve_dem",
-           "check_sun"]
+           "anchor_window_grid", "overlapping_windows", "random_window", "render_map",
+           "render_map_stack", "OrthoPairPlan", "plan_ortho_pair", "cut_ortho_pair",
+           "write_ortho_pairs", "check_sun"]
 
 ANCHOR_SUNS: list[Sun] = [Sun(azimuth_deg=float(az), elevation_deg=float(el))
                           for el in (2, 4) for az in (0, 90, 180, 270)]
@@ -51,12 +54,26 @@ OBSERVATION_SUNS: list[Sun] = [Sun(azimuth_deg=float(az), elevation_deg=float(el
                                for el in range(0, 5) for az in range(0, 360, 30)]
 
 
-def check_sun(azimuth_deg: float, elevation_deg: float, option: str = "--elevation") -> None:
-    """Raise :class:`InputError` unless elevation is within 0-90 deg and azimuth is finite."""
+# Draws of the observation window before plan_ortho_pair gives up: enough that a min_overlap the
+# grid allows is found in practice, few enough to fail fast when none is.
+_MAX_WINDOW_DRAWS = 1000
+# Sun angles enter the per-sun noise seed in milli-degrees: suns 0.001 deg apart get other noise.
+_SUN_SEED_SCALE = 1000
+
+
+def check_sun(azimuth_deg: float, elevation_deg: float, parameter: str | None = None) -> None:
+    """Raise :class:`ParameterError` unless elevation is within 0-90 deg and azimuth is finite.
+    The error names ``parameter`` (a sun list) when given, else ``azimuth_deg`` or
+    ``elevation_deg``."""
     if not np.isfinite(azimuth_deg):
-        raise InputError(f"sun azimuth {azimuth_deg} is not a finite number of degrees")
+        if parameter:
+            raise ParameterError(parameter, f"holds a sun azimuth of {azimuth_deg}, "
+                                            "not a finite number of degrees")
+        raise ParameterError("azimuth_deg", f"must be a finite number of degrees (got {azimuth_deg})")
     if not (np.isfinite(elevation_deg) and 0.0 <= elevation_deg <= 90.0):
-        raise InputError(f"{option}: sun elevation {elevation_deg} deg is outside 0-90 deg")
+        if parameter:
+            raise ParameterError(parameter, f"holds a sun elevation of {elevation_deg} deg, outside 0-90 deg")
+        raise ParameterError("elevation_deg", f"must be within 0-90 deg (got {elevation_deg})")
 
 
 @dataclass(frozen=True)
@@ -86,9 +103,9 @@ class Window:
 def _check_window(map_shape: tuple[int, int], window: tuple[int, int]) -> tuple[int, int]:
     w, h = int(window[0]), int(window[1])
     if w <= 0 or h <= 0:
-        raise InputError(f"--window: {w}x{h} must be positive")
+        raise ParameterError("window", f"must be positive (got {w}x{h})")
     if w > map_shape[1] or h > map_shape[0]:
-        raise InputError(f"--window: {w}x{h} is larger than the {map_shape[1]}x{map_shape[0]} map")
+        raise ParameterError("window", f"{w}x{h} is larger than the {map_shape[1]}x{map_shape[0]} map")
     return w, h
 
 
@@ -127,18 +144,21 @@ class OrthoPairConfig:
     observation_suns: tuple[tuple[float, float], ...] = tuple((s.azimuth_deg, s.elevation_deg) for s in OBSERVATION_SUNS)
 
     def validate(self, map_shape: tuple[int, int]) -> None:
-        """Raise :class:`InputError` for settings that cannot produce pairs on this map."""
+        """Raise :class:`ParameterError` (naming the field) for settings that cannot produce
+        pairs on this map."""
         _check_window(map_shape, self.window)
         if not 0.0 < self.min_overlap <= 1.0:
-            raise InputError(f"--min-overlap: {self.min_overlap} must be in (0, 1]")
-        if self.n_correspondences < 0 or self.shadow_opening < 0 or self.noise_std < 0:
-            raise InputError("--correspondences, --shadow-opening and --noise must be >= 0")
-        if not self.anchor_suns or not self.observation_suns:
-            raise InputError("ortho pairs need at least one anchor and one observation sun")
-        for az, el in (*self.anchor_suns, *self.observation_suns):
-            check_sun(az, el, "sun list")
+            raise ParameterError("min_overlap", f"must be in (0, 1] (got {self.min_overlap})")
+        for name in ("n_correspondences", "shadow_opening", "noise_std"):
+            if getattr(self, name) < 0:
+                raise ParameterError(name, f"must be >= 0 (got {getattr(self, name)})")
+        for name in ("anchor_suns", "observation_suns"):
+            if not getattr(self, name):
+                raise ParameterError(name, "must hold at least one sun")
+            for az, el in getattr(self, name):
+                check_sun(az, el, name)
         if not anchor_window_grid(map_shape, self.window):
-            raise InputError(f"--window: {self.window} leaves no anchor window in the map")
+            raise ParameterError("window", f"{self.window} leaves no anchor window in the map")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -146,43 +166,6 @@ class OrthoPairConfig:
         d["anchor_suns"] = [list(s) for s in self.anchor_suns]
         d["observation_suns"] = [list(s) for s in self.observation_suns]
         return d
-
-
-# ---------------------------------------------------------------------------------------------
-# DEM input
-
-
-@dataclass(frozen=True)
-class DemSpec:
-    """A procedural DEM to generate: ``shape`` (rows, cols), ``pixel_size`` m/px, ``preset``
-    (a :data:`synth.dem.PRESETS` name) and ``seed``."""
-
-    shape: tuple[int, int]
-    pixel_size: float = 10.0
-    preset: str = "highlands"
-    seed: int = 0
-
-
-def resolve_dem(dem) -> tuple[object, dict]:
-    """Turn a DEM file path, a :class:`DemSpec` or a :class:`synth.dem.Dem` into
-    ``(Dem, source)``; ``source`` describes where it came from (for meta.json). Files are read
-    with :func:`synth.dem_io.read_dem` (nodata filled with the nearest valid height)."""
-    from synth.dem import generate_dem
-
-    if isinstance(dem, DemSpec):
-        d = generate_dem(tuple(dem.shape), pixel_size=dem.pixel_size, seed=dem.seed, config=dem.preset)
-        return d, {"generator": "synth.dem.generate_dem", "shape": list(dem.shape),
-                   "pixel_size": float(dem.pixel_size), "preset": dem.preset, "seed": int(dem.seed)}
-    if isinstance(dem, (str, os.PathLike)):
-        from synth.dem_io import read_dem
-
-        d = read_dem(dem)
-        source = {"file": Path(dem).name}
-    elif hasattr(dem, "heights"):
-        d, source = dem, {}
-    else:
-        raise InputError(f"--dem: expected a DEM file, a DemSpec or a Dem, got {type(dem).__name__}")
-    return d, source
 
 
 # ---------------------------------------------------------------------------------------------
@@ -205,7 +188,7 @@ def _heights_and_px(dem, pixel_size: float | None) -> tuple[np.ndarray, float]:
     heights = getattr(dem, "heights", dem)
     px = pixel_size if pixel_size is not None else getattr(dem, "pixel_size", None)
     if px is None:
-        raise InputError("pixel_size is required when a plain height array is given")
+        raise ParameterError("pixel_size", "is required when a plain height array is given")
     return np.asarray(heights, np.float32), float(px)
 
 
@@ -217,8 +200,8 @@ def _render_key(heights: np.ndarray, pixel_size: float, photometry: str, noise_s
 
 def _sun_seed(seed: int, sun: Sun) -> int:
     # Noise differs per sun but is a pure function of (seed, sun), so cached and fresh maps agree.
-    return int(np.random.SeedSequence([int(seed), int(round(sun.azimuth_deg * 1000)),
-                                       int(round(sun.elevation_deg * 1000))]).generate_state(1)[0])
+    return int(np.random.SeedSequence([int(seed), int(round(sun.azimuth_deg * _SUN_SEED_SCALE)),
+                                       int(round(sun.elevation_deg * _SUN_SEED_SCALE))]).generate_state(1)[0])
 
 
 def render_map(dem, sun: Sun, pixel_size: float | None = None, photometry: str = "lunar_lambert",
@@ -284,12 +267,13 @@ def plan_ortho_pair(index: int, seed: int, config: OrthoPairConfig, grid: list[W
     rng = pair_rng(seed, index)
     obs = int(rng.integers(len(config.observation_suns)))
     anc = int(rng.integers(len(config.anchor_suns)))
-    for _ in range(1000):
+    for _ in range(_MAX_WINDOW_DRAWS):
         w1 = random_window(map_shape, config.window, rng)
         hits = overlapping_windows(w1, grid, config.min_overlap)
         if hits:
             return OrthoPairPlan(index, anc, obs, grid[hits[int(rng.integers(len(hits)))]], w1)
-    raise InputError(f"--min-overlap {config.min_overlap}: no observation window overlaps the anchor grid enough")
+    raise ParameterError("min_overlap", f"{config.min_overlap} leaves no observation window overlapping "
+                                        "the anchor grid enough")
 
 
 def cut_ortho_pair(plan: OrthoPairPlan, seed: int, config: OrthoPairConfig,
@@ -304,7 +288,7 @@ def cut_ortho_pair(plan: OrthoPairPlan, seed: int, config: OrthoPairConfig,
     sh1 = observation_map[1][plan.window1.slices]
     dx, dy = plan.window0.col - plan.window1.col, plan.window0.row - plan.window1.row
     # A separate stream for correspondences, so changing their number leaves the windows alone.
-    rng = np.random.default_rng([int(seed), int(plan.index), 1])
+    rng = np.random.default_rng([int(seed), int(plan.index), CORRESPONDENCE_STREAM])
     corr = sample_correspondences(OrthoMapping(dx, dy, img1.shape), img0.shape, config.n_correspondences,
                                   rng, masked_shadow(sh0, config.shadow_opening),
                                   masked_shadow(sh1, config.shadow_opening), img1.shape)
@@ -321,64 +305,81 @@ def _source_of(dem, dem_source: dict | None) -> dict:
     return src
 
 
+
+
 def write_ortho_pairs(out: str | os.PathLike, dem, n_pairs: int, config: OrthoPairConfig = OrthoPairConfig(),
                       seed: int = 0, split: str = "train",
                       cache_dir: str | os.PathLike | None = None) -> Path:
     """Write (or resume) an ortho pair set of ``n_pairs`` pairs in directory ``out``.
 
-    ``dem`` is a DEM file path, a :class:`DemSpec` or a :class:`synth.dem.Dem`. ``split``
+    ``dem`` is a DEM file path, a :class:`synth.dem_source.DemSpec` or a :class:`synth.dem.Dem`. ``split``
     ("train", or "seen"/"unseen" for test sets: the training DEM with another seed, or another
     DEM / region) is part of the set's identity in meta.json with the config, seed and DEM.
     Everything is validated before the first file is written; pairs already in the manifest are
     skipped. ``cache_dir`` optionally keeps the rendered maps as PNGs. Returns ``out``.
     """
-    dem, dem_source = resolve_dem(dem)
-    heights = np.asarray(getattr(dem, "heights", dem))
-    if heights.ndim != 2:
-        raise InputError(f"--dem: expected a 2-D height map, got shape {heights.shape}")
-    map_shape = heights.shape
-    if n_pairs < 0:
-        raise InputError(f"--pairs: {n_pairs} must be >= 0")
-    config.validate(map_shape)
-    meta = make_meta("ortho", {**config.to_json(), "split": split}, seed, _source_of(dem, dem_source))
+    dem, meta = _ortho_set_identity(dem, n_pairs, config, seed, split)
     existing = check_output_dataset(out, meta)
     done = {e["index"] for e in existing}
     out = Path(out)
     begin_dataset(out, meta, existing)
-
+    map_shape = np.asarray(getattr(dem, "heights", dem)).shape
     grid = anchor_window_grid(map_shape, config.window)
     plans = [plan_ortho_pair(i, seed, config, grid, map_shape) for i in range(n_pairs) if i not in done]
-    anchor_suns = [Sun(azimuth_deg=a, elevation_deg=e) for a, e in config.anchor_suns]
-    obs_suns = [Sun(azimuth_deg=a, elevation_deg=e) for a, e in config.observation_suns]
-    render = dict(photometry=config.photometry, noise_std=config.noise_std, seed=seed, cache_dir=cache_dir)
     if plans:
-        needed = sorted({p.anchor_sun for p in plans})
-        stack = render_map_stack(dem, [anchor_suns[k] for k in needed], description="anchor maps", **render)
-        anchors = {k: (stack.images[j], stack.shadows[j]) for j, k in enumerate(needed)}
-        # One observation map in memory at a time: pairs grouped by observation sun.
-        plans.sort(key=lambda p: (p.observation_sun, p.index))
-        current, obs_map = None, None
-        for plan in track(plans, f"ortho pairs -> {out.name}", len(plans)):
-            if plan.observation_sun != current:
-                current = plan.observation_sun
-                obs_map = render_map(dem, obs_suns[current], **render)
-            pair = cut_ortho_pair(plan, seed, config, anchors[plan.anchor_sun], obs_map)
-            stem = f"{plan.index:06d}"
-            files = {"image0": f"images/{stem}_0.png", "image1": f"images/{stem}_1.png",
-                     "shadow0": f"masks/{stem}_0.png", "shadow1": f"masks/{stem}_1.png"}
-            for key, rel in files.items():
-                write_png(out / rel, pair[key])
-            a, o = anchor_suns[plan.anchor_sun], obs_suns[plan.observation_sun]
-            entry = {"index": plan.index, "kind": "ortho", **files,
-                     "sun0": sun_to_json(a), "sun1": sun_to_json(o),
-                     "offset": [int(pair["offset"][0]), int(pair["offset"][1])],
-                     "window0": plan.window0.to_list(), "window1": plan.window1.to_list(),
-                     "shadow_fraction0": round(float(pair["shadow0"].mean()), 6),
-                     "shadow_fraction1": round(float(pair["shadow1"].mean()), 6),
-                     "correspondences": np.round(pair["correspondences"], 3).tolist()}
-            append_manifest(out / MANIFEST, [entry])
-    entries = read_manifest(out / MANIFEST)
+        _write_planned_pairs(out, dem, plans, config, seed, cache_dir)
+    entries = read_dataset_manifest(out / MANIFEST)
     finish_dataset(out, meta, {"pairs": len(entries),
                                "correspondences": int(sum(len(e["correspondences"]) for e in entries))})
     log.info("%s: %d ortho pairs", out, len(entries))
     return out
+
+
+def _ortho_set_identity(dem, n_pairs: int, config: OrthoPairConfig, seed: int,
+                        split: str) -> tuple[object, dict]:
+    """Resolve and validate the inputs of :func:`write_ortho_pairs`: ``(dem, meta identity)``."""
+    dem, dem_source = resolve_dem(dem)
+    heights = np.asarray(getattr(dem, "heights", dem))
+    if heights.ndim != 2:
+        raise ParameterError("dem", f"must be a 2-D height map (got shape {heights.shape})")
+    if n_pairs < 0:
+        raise ParameterError("n_pairs", f"must be >= 0 (got {n_pairs})")
+    config.validate(heights.shape)
+    return dem, make_meta("ortho", {**config.to_json(), "split": split}, seed, _source_of(dem, dem_source))
+
+
+def _write_planned_pairs(out: Path, dem, plans: list[OrthoPairPlan], config: OrthoPairConfig, seed: int,
+                         cache_dir: str | os.PathLike | None) -> None:
+    """Render the maps that ``plans`` need and write each pair (files, then its manifest line)."""
+    anchor_suns = [Sun(azimuth_deg=a, elevation_deg=e) for a, e in config.anchor_suns]
+    obs_suns = [Sun(azimuth_deg=a, elevation_deg=e) for a, e in config.observation_suns]
+    render = dict(photometry=config.photometry, noise_std=config.noise_std, seed=seed, cache_dir=cache_dir)
+    needed = sorted({p.anchor_sun for p in plans})
+    stack = render_map_stack(dem, [anchor_suns[k] for k in needed], description="anchor maps", **render)
+    anchors = {k: (stack.images[j], stack.shadows[j]) for j, k in enumerate(needed)}
+    # One observation map in memory at a time: pairs grouped by observation sun.
+    plans = sorted(plans, key=lambda p: (p.observation_sun, p.index))
+    current, obs_map = None, None
+    for plan in track(plans, f"ortho pairs -> {out.name}", len(plans)):
+        if plan.observation_sun != current:
+            current = plan.observation_sun
+            obs_map = render_map(dem, obs_suns[current], **render)
+        pair = cut_ortho_pair(plan, seed, config, anchors[plan.anchor_sun], obs_map)
+        entry = _write_ortho_pair(out, plan, pair, anchor_suns[plan.anchor_sun], obs_suns[plan.observation_sun])
+        append_manifest(out / MANIFEST, [entry])
+
+
+def _write_ortho_pair(out: Path, plan: OrthoPairPlan, pair: dict, sun0: Sun, sun1: Sun) -> dict:
+    """Write one cut pair's images and masks under ``out``; return its manifest entry."""
+    stem = f"{plan.index:06d}"
+    files = {"image0": f"images/{stem}_0.png", "image1": f"images/{stem}_1.png",
+             "shadow0": f"masks/{stem}_0.png", "shadow1": f"masks/{stem}_1.png"}
+    for key, rel in files.items():
+        write_png(out / rel, pair[key])
+    return {"index": plan.index, "kind": "ortho", **files,
+            "sun0": sun_to_json(sun0), "sun1": sun_to_json(sun1),
+            "offset": [int(pair["offset"][0]), int(pair["offset"][1])],
+            "window0": plan.window0.to_list(), "window1": plan.window1.to_list(),
+            "shadow_fraction0": round(float(pair["shadow0"].mean()), FRACTION_DECIMALS),
+            "shadow_fraction1": round(float(pair["shadow1"].mean()), FRACTION_DECIMALS),
+            "correspondences": np.round(pair["correspondences"], CORRESPONDENCE_DECIMALS).tolist()}

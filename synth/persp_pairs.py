@@ -18,7 +18,7 @@ Files per group in ``cams/GGGGG/``: ``cam0.png``, ``cam0_shadow.png``, ``depth0.
 ``depth1.npy`` (float32 camera-z metres, NaN = no terrain), ``frame_KK.png`` and
 ``frame_KK_shadow.png``. A group's manifest lines are appended together after its files, each
 carrying ``group`` and ``group_size``, so resuming keeps only complete groups.
-Correspondences avoid pixels without terrain and large shadows (:func:`synth.dataset.masked_shadow`).
+Correspondences avoid pixels without terrain and large shadows (:func:`synth.ground_truth.masked_shadow`).
 """
 
 from __future__ import annotations
@@ -32,15 +32,21 @@ from pathlib import Path
 
 import numpy as np
 
-from nacbase.errors import InputError
+from nacbase.errors import InputError, ParameterError
 from nacbase.progress import track
-from synth.dataset import (MANIFEST, CameraModel, PerspectiveMapping, append_manifest, begin_dataset,
-                           check_output_dataset, finish_dataset, make_meta, masked_shadow, pair_rng,
-                           read_manifest, sample_correspondences, sun_to_json, write_npy, write_png)
-from synth.pairs import check_sun, resolve_dem
-from synth.perspective import (PinholeCamera, correspondences, nadir_position, raycast,
-                               render_perspective)
+from synth.array_files import write_npy, write_png
+from synth.camera import PinholeCamera
+from synth.dataset_manifest import (CORRESPONDENCE_DECIMALS, FRACTION_DECIMALS, MANIFEST, append_manifest,
+                                    make_meta, read_dataset_manifest, sun_to_json)
+from synth.dataset_writer import (CORRESPONDENCE_STREAM, begin_dataset, check_output_dataset, finish_dataset,
+                                  pair_rng)
+from synth.dem_source import resolve_dem
+from synth.ground_truth import CameraModel, PerspectiveMapping, masked_shadow, sample_correspondences
+from synth.pairs import check_sun
+from synth.perspective import render_perspective
+from synth.raycast import nadir_position, raycast
 from synth.render import PHOTOMETRY, Sun
+from synth.view_mapping import correspondences
 
 log = logging.getLogger(__name__)
 
@@ -48,12 +54,23 @@ SET_MAX_ANGLE_DEG: dict[str, float] = {"A": 15.0, "B": 45.0}
 CAM0_SUN = Sun(azimuth_deg=0.0, elevation_deg=4.0)
 FRAME_SUNS: list[Sun] = [Sun(azimuth_deg=float(az), elevation_deg=float(el))
                          for el in (2, 4, 6) for az in range(0, 360, 45)]
+# Co-visibility is estimated on every 8th pixel of cam0 in x and y: enough points for a fraction,
+# 64 times cheaper than every pixel.
 _COVIS_STEP_PX = 8
+# Smallest camera image side, pixels: one co-visibility step, below which the co-visibility
+# estimate rests on a single pixel.
+_MIN_IMAGE_SIDE_PX = 8
+# Tag of the frames' noise streams, apart from the correspondence stream; frame -1 is cam0's.
+_FRAME_NOISE_STREAM = 7
+_CAM0_FRAME = -1
 
 
 @dataclass(frozen=True)
 class PerspPairConfig:
-    """Perspective pair set settings (angles deg, distances m, image size px)."""
+    """Perspective pair set settings (angles deg, distances m, image size px). A cam1 draw is kept
+    when at least ``min_covisibility`` of cam0's terrain is visible in it (else redrawn, up to
+    ``max_tries`` times); a frame is dropped when more than ``max_shadow_fraction`` of its
+    terrain pixels lie in shadow."""
 
     set_name: str = "A"
     max_angle_deg: float = 15.0
@@ -77,29 +94,40 @@ class PerspPairConfig:
         """Config of set "A" (pitch/roll up to 15 deg) or "B" (up to 45 deg)."""
         key = str(name).upper()
         if key not in SET_MAX_ANGLE_DEG:
-            raise InputError(f"--set: {name!r} unknown (choose A or B)")
+            raise ParameterError("set_name", f"must be A or B (got {name!r})")
         return cls(set_name=key, max_angle_deg=SET_MAX_ANGLE_DEG[key], **overrides)
 
     def validate(self) -> None:
-        """Raise :class:`InputError` for settings that cannot produce pairs."""
+        """Raise :class:`ParameterError` (naming the field) for settings that cannot produce pairs."""
         if not 0.0 <= self.max_angle_deg < 90.0:
-            raise InputError(f"max_angle_deg {self.max_angle_deg}: must be in 0-90 deg")
-        if self.max_translation_m < 0 or self.altitude_m <= 0:
-            raise InputError("max_translation_m must be >= 0 and altitude_m > 0")
+            raise ParameterError("max_angle_deg", f"must be in 0-90 deg (got {self.max_angle_deg})")
+        if self.max_translation_m < 0:
+            raise ParameterError("max_translation_m", f"must be >= 0 (got {self.max_translation_m})")
+        if self.altitude_m <= 0:
+            raise ParameterError("altitude_m", f"must be > 0 (got {self.altitude_m})")
         if not 0.0 < self.hfov_deg < 180.0:
-            raise InputError(f"hfov_deg {self.hfov_deg}: must be in (0, 180) deg")
-        if self.width < 8 or self.height < 8:
-            raise InputError(f"--image-size {self.width}x{self.height}: must be at least 8x8")
-        if not (0.0 <= self.min_covisibility <= 1.0 and 0.0 < self.max_shadow_fraction <= 1.0):
-            raise InputError("min_covisibility must be in 0-1 and max_shadow_fraction in (0, 1]")
-        if self.max_tries < 1 or self.n_correspondences < 0 or self.shadow_opening < 0 or self.noise_std < 0:
-            raise InputError("max_tries must be >= 1; --correspondences, shadow_opening, noise >= 0")
+            raise ParameterError("hfov_deg", f"must be in (0, 180) deg (got {self.hfov_deg})")
+        for name in ("width", "height"):
+            if getattr(self, name) < _MIN_IMAGE_SIDE_PX:
+                raise ParameterError(name, f"must be at least {_MIN_IMAGE_SIDE_PX} px "
+                                           f"(image {self.width}x{self.height})")
+        if not 0.0 <= self.min_covisibility <= 1.0:
+            raise ParameterError("min_covisibility", f"must be in 0-1 (got {self.min_covisibility})")
+        if not 0.0 < self.max_shadow_fraction <= 1.0:
+            raise ParameterError("max_shadow_fraction", f"must be in (0, 1] (got {self.max_shadow_fraction})")
+        if self.max_tries < 1:
+            raise ParameterError("max_tries", f"must be >= 1 (got {self.max_tries})")
+        for name in ("n_correspondences", "shadow_opening", "noise_std"):
+            if getattr(self, name) < 0:
+                raise ParameterError(name, f"must be >= 0 (got {getattr(self, name)})")
         if self.photometry not in PHOTOMETRY:
-            raise InputError(f"photometry {self.photometry!r}: unknown (choose from {', '.join(PHOTOMETRY)})")
+            raise ParameterError("photometry", f"{self.photometry!r} is unknown "
+                                               f"(choose from {', '.join(PHOTOMETRY)})")
         if not self.frame_suns:
-            raise InputError("perspective pairs need at least one frame sun")
-        for az, el in (self.cam0_sun, *self.frame_suns):
-            check_sun(az, el, "sun list")
+            raise ParameterError("frame_suns", "must hold at least one sun")
+        check_sun(*self.cam0_sun, "cam0_sun")
+        for az, el in self.frame_suns:
+            check_sun(az, el, "frame_suns")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -121,13 +149,14 @@ def _camera_box(shape: tuple[int, int], pixel_size: float, config: PerspPairConf
     box = (margin, x_max_map - margin, y_min_map + margin, -margin)
     if box[0] > box[1] or box[2] > box[3]:
         raise InputError(
-            f"--dem/--size: the {shape[1]}x{shape[0]} px DEM ({x_max_map:.0f} m wide) is smaller than "
-            f"the camera footprint plus translation ({2 * margin:.0f} m); use a larger DEM or lower altitude")
+            f"the {shape[1]}x{shape[0]} px DEM ({x_max_map:.0f} m wide) is smaller than the camera "
+            f"footprint plus translation ({2 * margin:.0f} m); use a larger DEM or a lower camera altitude")
     return box
 
 
 def _frame_seed(seed: int, group: int, k: int) -> int:
-    return int(np.random.SeedSequence([int(seed), int(group), int(k), 7]).generate_state(1)[0])
+    tags = [int(seed), int(group), int(k), _FRAME_NOISE_STREAM]
+    return int(np.random.SeedSequence(tags).generate_state(1)[0])
 
 
 def _covisibility(depth0: np.ndarray, cam0: PinholeCamera, cam1: PinholeCamera, depth1: np.ndarray) -> float:
@@ -164,7 +193,7 @@ def _plan_group(group: int, seed: int, heights: np.ndarray, pixel_size: float,
     sun0 = Sun(azimuth_deg=config.cam0_sun[0], elevation_deg=config.cam0_sun[1])
     r0 = render_perspective(heights, pixel_size, cam0, sun0, photometry=config.photometry,
                             noise_std=config.noise_std,
-                            seed=_frame_seed(seed, group, -1) if config.noise_std > 0 else None)
+                            seed=_frame_seed(seed, group, _CAM0_FRAME) if config.noise_std > 0 else None)
     for _ in range(config.max_tries):
         pitch, roll = rng.uniform(0.0, config.max_angle_deg, size=2)
         radius = config.max_translation_m * math.sqrt(rng.uniform())
@@ -209,7 +238,7 @@ def _write_group(out: Path, group: int, seed: int, heights: np.ndarray, pixel_si
         shadow_fraction = float(r1.shadow[valid1].mean()) if valid1.any() else 1.0
         if shadow_fraction > config.max_shadow_fraction:
             continue
-        rng = np.random.default_rng([int(seed), int(group), int(k), 1])
+        rng = np.random.default_rng([int(seed), int(group), int(k), CORRESPONDENCE_STREAM])
         corr = sample_correspondences(mapping, valid0.shape, config.n_correspondences, rng, exclude0,
                                       masked_shadow(r1.shadow, config.shadow_opening) | ~valid1,
                                       valid1.shape)
@@ -229,11 +258,13 @@ def _write_group(out: Path, group: int, seed: int, heights: np.ndarray, pixel_si
             "depth0": f"{sub}/depth0.npy", "depth1": f"{sub}/depth1.npy",
             "sun0": sun_to_json(sun0), "sun1": sun_to_json(sun),
             "camera0": cam0_m.to_json(), "camera1": cam1_m.to_json(),
-            "pitch_deg": round(plan.pitch_deg, 6), "roll_deg": round(plan.roll_deg, 6),
-            "covisibility": round(plan.covisibility, 6),
-            "shadow_fraction0": round(float(r0.shadow[valid0].mean()) if valid0.any() else 1.0, 6),
-            "shadow_fraction1": round(shadow_fraction, 6),
-            "correspondences": np.round(corr, 3).tolist(),
+            "pitch_deg": round(plan.pitch_deg, FRACTION_DECIMALS),
+            "roll_deg": round(plan.roll_deg, FRACTION_DECIMALS),
+            "covisibility": round(plan.covisibility, FRACTION_DECIMALS),
+            "shadow_fraction0": round(float(r0.shadow[valid0].mean()) if valid0.any() else 1.0,
+                                      FRACTION_DECIMALS),
+            "shadow_fraction1": round(shadow_fraction, FRACTION_DECIMALS),
+            "correspondences": np.round(corr, CORRESPONDENCE_DECIMALS).tolist(),
         })
     for e in entries:
         e["group_size"] = len(entries)
@@ -245,7 +276,7 @@ def write_persp_pairs(out: str | os.PathLike, dem, n_cams: int,
     """Write (or resume) a perspective pair set of ``n_cams`` camera groups (up to
     ``len(config.frame_suns)`` pairs each) in directory ``out``.
 
-    ``dem`` is a DEM file path, a :class:`synth.pairs.DemSpec` or a :class:`synth.dem.Dem`.
+    ``dem`` is a DEM file path, a :class:`synth.dem_source.DemSpec` or a :class:`synth.dem.Dem`.
     Everything is validated before the first file is written; complete groups already in the
     manifest are skipped, incomplete ones redone. Returns ``out``.
     """
@@ -253,7 +284,7 @@ def write_persp_pairs(out: str | os.PathLike, dem, n_cams: int,
     heights = np.ascontiguousarray(dem.heights, np.float32)
     px = float(dem.pixel_size)
     if n_cams < 0:
-        raise InputError(f"--cams: {n_cams} must be >= 0")
+        raise ParameterError("n_cams", f"must be >= 0 (got {n_cams})")
     config.validate()
     _camera_box(heights.shape, px, config)
     source = {**dem_source, "shape": list(heights.shape), "pixel_size": px,
@@ -268,7 +299,7 @@ def write_persp_pairs(out: str | os.PathLike, dem, n_cams: int,
         if plan is None:
             continue
         append_manifest(out / MANIFEST, _write_group(out, group, seed, heights, px, config, plan))
-    entries = read_manifest(out / MANIFEST)
+    entries = read_dataset_manifest(out / MANIFEST)
     groups = {int(e["group"]) for e in entries}
     finish_dataset(out, meta, {"pairs": len(entries), "camera_groups": len(groups),
                                "correspondences": int(sum(len(e["correspondences"]) for e in entries))})

@@ -29,6 +29,15 @@ BOUNCE_SIGMA_PX = 8.0
 
 # McEwen (1996) lunar-Lambert limb-darkening polynomial L(phase), phase in degrees.
 _MCEWEN_L = (1.0, -0.019, 2.42e-4, -1.46e-6)
+# Shadow scan height tolerance: this fraction of the largest height (float32 round-off) plus
+# this fraction of the scan's total sun-line drop, so flat or exactly grazing terrain is not
+# self-shadowed.
+_SHADOW_HEIGHT_RTOL = 1e-6
+_SHADOW_DROP_RTOL = 1e-9
+# Elements per block of sun lines in the shadow scan (bounds temporary memory to tens of MB).
+_SHADOW_BLOCK_ELEMENTS = 1 << 21
+# The default exposure's percentile is taken over about this many samples (a regular subgrid).
+_EXPOSURE_SAMPLES = 1e6
 
 
 @dataclass(frozen=True)
@@ -64,7 +73,9 @@ class Sun:
         return np.array([v[0], -v[1], v[2]])
 
 
-def _check_heights(heights, pixel_size) -> tuple[np.ndarray, float]:
+def check_heights(heights, pixel_size) -> tuple[np.ndarray, float]:
+    """Validate a height grid (finite numbers, at least 2x2, metres) and its pixel size (m/px);
+    returns ``(heights as float32, pixel_size as float)``."""
     h = np.asarray(heights)
     if h.ndim != 2 or h.shape[0] < 2 or h.shape[1] < 2:
         raise InputError(f"heights: expected a 2-D array of at least 2x2, got shape {h.shape}")
@@ -89,7 +100,7 @@ def surface_normals(heights, pixel_size) -> np.ndarray:
 
     Slopes are central differences in metres per metre (one-sided at the border).
     """
-    h, ps = _check_heights(heights, pixel_size)
+    h, ps = check_heights(heights, pixel_size)
     dz_dy, dz_dx = np.gradient(h, ps)
     n = np.empty(h.shape + (3,), np.float32)
     inv = 1.0 / np.sqrt(1.0 + dz_dx * dz_dx + dz_dy * dz_dy)
@@ -144,7 +155,7 @@ def cast_shadow_mask(heights, pixel_size, sun: Sun) -> np.ndarray:
     value. Pixels sit on the exact lines to within half a pixel across the sun direction; terrain
     outside the grid casts no shadow. Elevation 90 gives no cast shadows.
     """
-    h, ps = _check_heights(heights, pixel_size)
+    h, ps = check_heights(heights, pixel_size)
     if not isinstance(sun, Sun):
         raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
     if sun.elevation_deg >= 90.0:
@@ -176,9 +187,9 @@ def _shadow_scan_east(h: np.ndarray, ps: float, ux: float, uy: float, tan_el: fl
     flat = h.reshape(-1)
     out = np.zeros(rows * cols, bool)
     # Height tolerance so that exactly flat or exactly grazing terrain is not self-shadowed.
-    eps = 1e-6 * (1.0 + float(np.max(np.abs(h)))) + 1e-9 * ps * cols * tan_el
+    eps = _SHADOW_HEIGHT_RTOL * (1.0 + float(np.max(np.abs(h)))) + _SHADOW_DROP_RTOL * ps * cols * tan_el
     col_term = (col * ux * ps * tan_el)[None, :]
-    block = max(1, (1 << 21) // cols)
+    block = max(1, _SHADOW_BLOCK_ELEMENTS // cols)
     for start in range(line_lo, line_hi + 1, block):
         lines = np.arange(start, min(start + block, line_hi + 1))
         r = lines[:, None] + off[None, :]
@@ -208,7 +219,7 @@ def default_exposure(heights, pixel_size, sun: Sun, photometry: str = "lunar_lam
     (and to 1.0 at elevation 0) when nothing is lit. ``normals``: optional precomputed
     :func:`surface_normals` of ``heights``.
     """
-    h, ps = _check_heights(heights, pixel_size)
+    h, ps = check_heights(heights, pixel_size)
     _check_photometry(photometry)
     n = surface_normals(h, ps) if normals is None else normals
     return _exposure_of(_direct_nadir(n, sun, photometry, albedo), sun, photometry)
@@ -216,7 +227,7 @@ def default_exposure(heights, pixel_size, sun: Sun, photometry: str = "lunar_lam
 
 def _exposure_of(unshadowed: np.ndarray, sun: Sun, photometry: str) -> float:
     """:func:`default_exposure` from the direct nadir radiance without cast shadows."""
-    step = max(1, int(math.sqrt(unshadowed.size / 1e6)))  # ~1e6 samples suffice
+    step = max(1, int(math.sqrt(unshadowed.size / _EXPOSURE_SAMPLES)))
     sample = unshadowed[::step, ::step]
     sample = sample[sample > 0]
     if sample.size:
@@ -324,7 +335,7 @@ def check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, nois
                         photons_full_scale, albedo):
     """Validate the inputs every renderer shares; returns ``(heights float, pixel_size, albedo)``.
     Raises :class:`InputError` naming the bad option."""
-    h, ps = _check_heights(heights, pixel_size)
+    h, ps = check_heights(heights, pixel_size)
     if not isinstance(sun, Sun):
         raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
     _check_photometry(photometry)

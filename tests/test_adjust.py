@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nacmosaic.adjust import Constraint, adjust, best_connected, solve_gains
-from nacmosaic.geometry import apply
+from nacmosaic.transforms import apply
 
 
 def _shift(dx, dy):
@@ -82,3 +82,10 @@ def test_gains_equalise_overlap_means():
     means = [(0, 1, 100.0, 200.0), (1, 2, 200.0, 50.0), (0, 2, 100.0, 50.0)]
     g = solve_gains(3, means, fixed=[0])
     assert g == pytest.approx([1.0, 0.5, 2.0], rel=1e-3)
+
+
+def test_frame_normalisation_is_about_the_centre_by_half_the_longer_side():
+    from nacmosaic.adjust import frame_normalisation
+
+    centre, scale = frame_normalisation((0, 0, 320, 480))
+    assert list(centre) == [159.5, 239.5] and scale == 240.0

@@ -186,6 +186,7 @@ def test_rebuild_reuses_cached_pairs(built):
     assert [p.stat().st_mtime_ns for p in sorted((again / "mosaic.tif.work" / "pairs").glob("*.npz"))] == stamps
 
 
+@pytest.mark.slow
 def test_reference_map_ties_the_mosaic_to_the_truth(scene, tmp_path):
     """With a correctly georeferenced basemap (a render of the DEM) as --reference, frames land on
     their true positions in absolute terms, not just relative to an anchor."""
@@ -458,9 +459,10 @@ SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 
 def _register_samples_pair(matcher_name: str, a: str = "nac_A.tif", b: str = "nac_D.tif", config=None):
     from nacmosaic.frames import frame_stats, open_frames
-    from nacmosaic.geometry import RegistrationConfig, register_pair
+    from nacmosaic.register import RegistrationConfig, register_pair
     from nacmosaic.match.base import get_matcher
-    from nacmosaic.overlap import footprint, mosaic_grid, overlap_pairs
+    from nacmosaic.grid import mosaic_grid
+    from nacmosaic.overlap import footprint, overlap_pairs
 
     truth = json.loads((SAMPLES / "truth.json").read_text())
     fa, fb = open_frames([SAMPLES / "frames" / a, SAMPLES / "frames" / b])
@@ -503,14 +505,14 @@ def test_samples_pair_180_deg_apart_registers_with_the_learned_matcher():
     assert np.allclose(np.median(r.points_j - r.points_i, axis=0), expected, atol=0.5)
 
 
+@pytest.mark.slow
 def test_a_pair_short_of_inliers_is_registered_again_on_a_denser_grid():
     """C-D (suns 108 deg apart) is the samples' weakest pair. Asked for one inlier more than the
     8 px grid gives, it is matched again with the dense variant (coarse grid at 4 half-cell
-    shifts, two-way, filtered) and accepted there, within 1 px of the truth (this pair alone is
-    0.5-0.8 px off on either grid; the adjustment over all pairs does better)."""
+    shifts, two-way, filtered) and accepted there, within 1 px of the truth."""
     from dataclasses import replace
 
-    from nacmosaic.geometry import RegistrationConfig
+    from nacmosaic.register import RegistrationConfig
 
     _need_samples_and_learned_matcher()
     once, expected = _register_samples_pair("loftr", "nac_C.tif", "nac_D.tif",
@@ -549,12 +551,10 @@ def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path)
     assert rows["bare_B.tif"]["shift_px"]["y"] == pytest.approx(0.0, abs=0.3)
 
 
+@pytest.mark.slow
 def test_samples_build_with_the_learned_matcher_recovers_the_truth(tmp_path):
     """The README's main job: all six committed samples (suns 0-180 deg apart) register with the
-    bundled learned matcher, and every frame lands within 0.5 px RMS of its true position.
-    Measured with the shipped weights: 0.11-0.31 px per frame with the default two refinement
-    rounds, 0.15-0.34 with one (the first weights reached only 0.34-0.60). SIFT leaves the bottom
-    row unregistered."""
+    bundled learned matcher, and every frame lands within 0.5 px RMS of its true position."""
     _need_samples_and_learned_matcher()
     truth = json.loads((SAMPLES / "truth.json").read_text())
     out = tmp_path / "mosaic.tif"

@@ -87,7 +87,7 @@ def test_match_writes_full_resolution_csv(patch_model, upsampled_pair, tmp_path)
     assert np.array_equal(m2.points0, raw.points0)
     assert np.mean(np.linalg.norm(m2.points1 - m2.points0 - 2 * np.asarray(SHIFT), axis=1) < 1.0) > 0.9
     result, lines = run("match", a, b, "-o", tmp_path / "s.csv", "--matcher", "sift", "--two-way-fine")
-    assert result.exit_code == 1 and "--two-way-fine applies to --matcher loftr" in lines[-1] and len(lines) == 1
+    assert result.exit_code == 1 and "--two-way-fine applies to LoFTR matchers" in lines[-1] and len(lines) == 1
     # --max-fine-std keeps a strict subset (the patch model's std: median 0.02, up to 0.65)
     sharp = tmp_path / "sharp.csv"
     result, _ = run("match", a, b, "-o", sharp, "--model", patch_model, "--max-size", 192, "--max-fine-std", 0.1,
@@ -96,7 +96,8 @@ def test_match_writes_full_resolution_csv(patch_model, upsampled_pair, tmp_path)
     kept = {tuple(p) for p in read_matches_csv(sharp).points0}
     assert 0 < len(kept) < len(raw) and kept < {tuple(p) for p in raw.points0}
     for bad, why in ((["--model", patch_model, "--max-fine-std", 0], "must be positive"),
-                     (["--matcher", "sift", "--max-fine-std", 0.9], "--max-fine-std applies to --matcher loftr")):
+                     (["--matcher", "sift", "--max-fine-std", 0.9], "--max-fine-std applies to LoFTR matchers"),
+                     (["--matcher", "sift", "--threshold", 0.3], "--threshold applies to LoFTR matchers")):
         result, lines = run("match", a, b, "-o", tmp_path / "bad.csv", *bad)
         assert result.exit_code == 1 and why in lines[-1] and len(lines) == 1
 
@@ -116,7 +117,7 @@ def test_match_grid_shifts(patch_model, upsampled_pair, tmp_path):
         assert np.allclose((m.points0 - 0.5) % (16 // (2 if n == 4 else 1)), 0.0)
     assert 3.5 * counts[1] <= counts[4] <= 4.5 * counts[1]
     for bad, why in ((["--model", patch_model, "--grid-shifts", 3], "must be 1, 2 or 4"),
-                     (["--matcher", "sift", "--grid-shifts", 2], "--grid-shifts applies to --matcher loftr")):
+                     (["--matcher", "sift", "--grid-shifts", 2], "--grid-shifts applies to LoFTR matchers")):
         result, lines = run("match", a, b, "-o", tmp_path / "bad.csv", *bad)
         assert result.exit_code == 1 and why in lines[-1] and len(lines) == 1
 
@@ -189,6 +190,16 @@ def test_eval_cli_reports_sift(tmp_path):
     assert (tmp_path / "rep" / "cells.csv").is_file() and (tmp_path / "rep" / "heatmap_seen.png").is_file()
     result, lines = run("eval", "--data", data, "--matcher", "nope", "-o", tmp_path / "rep2")
     assert result.exit_code == 1 and "unknown matcher 'nope'" in lines[-1]
+    # the library names EvalConfig's fields; the CLI shows the flags that set them
+    for args, message in ((("--sweep", "0.5,1.5"), "--sweep confidence floors must lie in [0, 1) (got 1.5)"),
+                          (("--az-bin", "0"), "--az-bin must be positive (got 0 deg)"),
+                          (("--el-bin", "-1"), "--el-bin must be positive (got -1 deg)"),
+                          (("--max-pairs", "0"), "--max-pairs must be at least 1 (got 0)"),
+                          (("--max-size", "8"), "--max-size must be at least 16 pixels (got 8)"),
+                          (("--resume", "--overwrite"), "--resume and --overwrite exclude each other")):
+        result, lines = run("eval", "--data", data, "--matcher", "sift", "-o", tmp_path / "rep3", *args)
+        assert result.exit_code == 1 and message in lines[-1], (args, lines)
+    assert not (tmp_path / "rep3").exists()
 
 
 def test_explain_attention_is_exact_linear_attention(tmp_path, patch_model):
@@ -221,7 +232,9 @@ def test_explain_attention_is_exact_linear_attention(tmp_path, patch_model):
     result, _ = run("explain", a, b, "--point", "80,64", "-o", tmp_path / "conf.png", "--model", patch_model)
     assert result.exit_code == 0, result.output
     result, lines = run("explain", a, b, "--point", "900,64", "-o", tmp_path / "x.png", "--model", patch_model)
-    assert result.exit_code == 1 and "lies outside e0.tif" in lines[-1]
+    assert result.exit_code == 1 and "--point 900,64 lies outside e0.tif" in lines[-1]
+    result, lines = run("explain", a, b, "--point", "80,64", "-o", tmp_path / "x.png", "--top", 0)
+    assert result.exit_code == 1 and "--top must be at least 1 (got 0)" in lines[-1]
     result, lines = run("explain", a, b, "--point", "80;64", "-o", tmp_path / "x.png", "--model", patch_model)
     assert result.exit_code == 1 and "expected X,Y" in lines[-1]
 
@@ -237,16 +250,38 @@ def test_explain_query_on_patch_model_points_at_truth(tmp_path, patch_model):
     assert np.allclose(res["top_locations"][0], (88, 56))
 
 
-def test_help_quotes_the_std_limit_eval_uses():
-    """The CLI does not import the LoFTR module at start-up (it loads OpenCV), so the help texts
-    write the limits out; this keeps them equal to :data:`DEFAULT_MAX_FINE_STD` and, for the
-    4-shift grid, :data:`DENSE_MAX_FINE_STD`."""
-    from nacmosaic.match.loftr import DEFAULT_MAX_FINE_STD, DENSE_MAX_FINE_STD
+def test_build_help_names_the_match_command_of_its_dense_retry(patch_model, upsampled_pair, tmp_path):
+    """``build --help`` tells a user that its dense retry matches as ``match --grid-shifts N
+    --two-way-fine --max-fine-std S``: that command gives exactly the retry's matches."""
+    import re
 
-    for command in ("match", "eval"):
-        result = runner.invoke(app, [command, "--help"], terminal_width=400)
-        assert result.exit_code == 0
-        text = " ".join(result.output.replace("\u2502", " ").split())  # rich's panel borders wrap the text
-        assert f"{DEFAULT_MAX_FINE_STD:g}" in text, command
-        assert f"{DENSE_MAX_FINE_STD:g} suits --grid-shifts 4" in text or \
-            f"'+sharp' drops std > {DENSE_MAX_FINE_STD:g}" in text, command
+    from nacmosaic.match.base import get_matcher
+    from nacmosaic.match.coherence import CoherentMatcher
+
+    result = runner.invoke(app, ["build", "--help"], terminal_width=400)
+    assert result.exit_code == 0
+    text = " ".join(result.output.replace("\u2502", " ").split())  # rich's panel borders wrap the text
+    quoted = re.search(r"as match (--grid-shifts \d+ --two-way-fine --max-fine-std [\d.]+)\)", text)
+    assert quoted, text
+    a, b = upsampled_pair
+    out = tmp_path / "dense.csv"
+    result, _ = run("match", a, b, "-o", out, "--model", patch_model, "--max-size", 192, *quoted.group(1).split())
+    assert result.exit_code == 0, result.output
+    got = read_matches_csv(out)
+    ra, rb = read_raster(a, max_size=192), read_raster(b, max_size=192)
+    retry = CoherentMatcher(get_matcher(f"onnx:{patch_model}", max_size=192).dense_variant())
+    want = retry.match(ra.data, rb.data, ra.mask, rb.mask).scaled(ra.scale, rb.scale)
+    assert len(want) > 100 and len(got) == len(want)
+    assert np.allclose(got.points0, want.points0, atol=1e-3) and np.allclose(got.points1, want.points1, atol=1e-3)
+
+
+def test_cli_and_its_option_defaults_load_no_model_runtime():
+    """The help texts read the LoFTR defaults from :mod:`nacmosaic.match.options`; importing the
+    CLI (and so printing ``--help``) loads no ONNX Runtime, OpenCV, torch or training."""
+    import subprocess
+    import sys
+
+    code = ("import sys, nacmosaic.cli, nacmosaic.match.options; "
+            "print(','.join(m for m in ('onnxruntime', 'cv2', 'torch', 'training') if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.strip() == "", result.stdout + result.stderr[-500:]

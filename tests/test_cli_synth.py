@@ -42,11 +42,15 @@ def dem_file(tmp_path_factory):
     return path
 
 
-def test_help_lists_commands():
+def test_help_lists_commands_and_their_options():
     result = run("--help")
     assert result.exit_code == 0
-    for cmd in ("dem", "render", "ortho-pairs", "persp-pairs", "contact-sheet"):
+    options = {"dem": "--pixel-size", "render": "--shadow-mask", "ortho-pairs": "--min-overlap",
+               "persp-pairs": "--image-size", "contact-sheet": "--tile"}
+    for cmd, option in options.items():
         assert cmd in result.output
+        sub = run(cmd, "--help")
+        assert sub.exit_code == 0 and option in sub.output, sub.output
 
 
 def test_dem_and_render_write_viewable_files(dem_file, tmp_path):
@@ -79,6 +83,11 @@ def test_ortho_pairs_errors_and_resume(dem_file, tmp_path):
     bogus = tmp_path / "dem.xyz"
     bogus.write_text("nope")
     assert_one_line_error(run("ortho-pairs", "--out", out, "--dem", bogus), "dem.xyz")
+    # Library parameters (n_pairs, n_correspondences) are worded with the flags that set them.
+    assert_one_line_error(run("ortho-pairs", "--out", out, "--dem", dem_file, "--window", "64x48",
+                              "--pairs", "-1"), "--pairs must be >= 0")
+    assert_one_line_error(run("ortho-pairs", "--out", out, "--dem", dem_file, "--window", "64x48",
+                              "--correspondences", "-2"), "--correspondences must be >= 0")
     assert not out.exists()
 
     args = ["ortho-pairs", "--out", out, "--dem", dem_file, "--window", "64x48", "--pairs", "3",
@@ -104,6 +113,11 @@ def test_ortho_pairs_errors_and_resume(dem_file, tmp_path):
 def test_persp_pairs_cli(tmp_path):
     out = tmp_path / "p"
     assert_one_line_error(run("persp-pairs", "--out", out, "--set", "C", "--size", "64"), "--set")
+    # Library parameters are worded with the flags that set them.
+    assert_one_line_error(run("persp-pairs", "--out", out, "--size", "256", "--pixel-size", "40",
+                              "--image-size", "4x36"), "--image-size must be at least 8 px")
+    assert_one_line_error(run("persp-pairs", "--out", out, "--size", "256", "--pixel-size", "40",
+                              "--cams", "-1"), "--cams must be >= 0")
     assert_one_line_error(run("persp-pairs", "--out", out, "--set", "A", "--size", "64"), "footprint")
     assert not out.exists()
     # 3 km altitude needs about 10 km of DEM: 256 px at 40 m/px.
@@ -123,6 +137,16 @@ def test_contact_sheet_cli(tmp_path):
     assert result.exit_code == 0, result.output
     img = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
     assert img.shape == (2 * (64 + 30) + 4, 3 * 64 + 2 * 4)  # 2 rows x 3 labelled tiles
+    # Each tile is the DEM under its own sun azimuth: the renders differ, and the caption strips
+    # above them are white paper with dark text.
+    tiles = [img[r * 98 + 30:r * 98 + 94, c * 68:c * 68 + 64].astype(float)
+             for r in (0, 1) for c in (0, 1, 2)]
+    for i, a in enumerate(tiles):
+        assert a.std() > 5
+        for b in tiles[i + 1:]:
+            assert np.abs(a - b).mean() > 2
+    caption = img[0:30, 0:64]
+    assert np.median(caption) == 255 and caption.min() < 128
     assert_one_line_error(run("contact-sheet", "--out", out, "--size", "96"), "already exists")
     assert_one_line_error(run("contact-sheet", "--out", tmp_path / "s2.png", "--elevation", "-1"), "elevation")
     assert not (tmp_path / "s2.png").exists()

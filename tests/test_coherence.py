@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nacbase.errors import InputError
-from nacmosaic.match.base import Matches
+from nacbase.errors import ParameterError
+from nacmosaic.match.base import MatcherBase, Matches
 from nacmosaic.match.coherence import CoherenceConfig, CoherentMatcher, coherent_mask, filter_coherent
 
 
@@ -64,7 +64,7 @@ def test_filter_and_wrapper_count_what_they_drop():
     m = filter_coherent(Matches(p0, p1, np.linspace(0, 1, len(p0))))
     assert len(m) == 64 and m.info["coherence_dropped"] == 1
 
-    class Fixed:
+    class Fixed(MatcherBase):
         name = "fixed"
 
         def match(self, image0, image1, mask0=None, mask1=None):
@@ -79,11 +79,13 @@ def test_filter_and_wrapper_count_what_they_drop():
     assert CoherentMatcher(Fixed(), CoherenceConfig(neighbours=10, min_support=5)).config.neighbours == 10
 
 
-@pytest.mark.parametrize("config", [CoherenceConfig(min_support=17), CoherenceConfig(min_support=0),
-                                    CoherenceConfig(tolerance_px=-1.0)])
-def test_bad_settings_are_refused(config):
-    with pytest.raises(InputError, match="coherence filter"):
+@pytest.mark.parametrize("config,field", [(CoherenceConfig(min_support=17), "min_support"),
+                                          (CoherenceConfig(min_support=0), "min_support"),
+                                          (CoherenceConfig(tolerance_px=-1.0), "tolerance_px")])
+def test_bad_settings_are_refused(config, field):
+    with pytest.raises(ParameterError) as err:
         coherent_mask(np.zeros((10, 2)), np.zeros((10, 2)), config)
+    assert err.value.parameter == field
 
 
 def test_second_round_keeps_a_right_match_crowded_by_wrong_ones():
@@ -125,5 +127,5 @@ def test_for_density_keeps_the_area_a_denser_set_is_judged_over():
     base = CoherenceConfig()
     assert (dense.tolerance_px, dense.tolerance_rel) == (base.tolerance_px, base.tolerance_rel)
     assert np.array_equal(coherent_mask(p0, p1, dense), ~wrong)
-    with pytest.raises(InputError, match="density factor"):
+    with pytest.raises(ParameterError, match="factor must be at least 1"):
         CoherenceConfig().for_density(0)

@@ -12,7 +12,7 @@ from nacmosaic.blend import BLENDERS, collapse, fill_invalid, get_blender, lapla
 from nacmosaic.compose import ComposeConfig, Placement, compose, to_dtype, write_cog
 from nacbase.errors import InputError
 from nacmosaic.frames import open_frame
-from nacmosaic.overlap import mosaic_grid
+from nacmosaic.grid import mosaic_grid
 
 
 def _texture(shape, seed=0):
@@ -28,7 +28,7 @@ def test_laplacian_pyramid_round_trip():
 
 def test_blenders_registry_and_errors():
     assert {"none", "feather", "multiband"} <= set(BLENDERS)
-    with pytest.raises(InputError, match="--blend"):
+    with pytest.raises(InputError, match="^blend "):
         get_blender("median")
 
 

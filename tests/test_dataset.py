@@ -7,22 +7,24 @@ import numpy as np
 import pytest
 
 from nacbase.errors import DatasetError, OutputError
-from synth.dataset import (CameraModel, OrthoMapping, PairSample, PerspectiveMapping, append_manifest,
-                           bilinear, check_output_dataset, load_dataset, make_meta, masked_shadow,
-                           read_manifest, sample_correspondences, write_meta)
+from synth.dataset import PairSample, load_dataset
+from synth.dataset_manifest import append_manifest, make_meta, read_dataset_manifest, write_meta
+from synth.dataset_writer import check_output_dataset
+from synth.ground_truth import (CameraModel, OrthoMapping, PerspectiveMapping, bilinear, masked_shadow,
+                                sample_correspondences)
 from synth.render import Sun
 
 
 def test_manifest_drops_torn_last_line_and_rejects_bad_middle(tmp_path):
     path = tmp_path / "manifest.jsonl"
     append_manifest(path, [{"index": 0}, {"index": 1}])
-    assert [e["index"] for e in read_manifest(path)] == [0, 1]
+    assert [e["index"] for e in read_dataset_manifest(path)] == [0, 1]
     with open(path, "a") as fh:
         fh.write('{"index": 2, "ima')
-    assert [e["index"] for e in read_manifest(path)] == [0, 1]
+    assert [e["index"] for e in read_dataset_manifest(path)] == [0, 1]
     path.write_text('{"index": 0}\nnot json\n{"index": 2}\n')
     with pytest.raises(DatasetError, match="line 2"):
-        read_manifest(path)
+        read_dataset_manifest(path)
 
 
 def test_output_dir_rules(tmp_path):

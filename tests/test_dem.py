@@ -7,8 +7,11 @@ import pyproj
 import pytest
 
 from nacbase.errors import InputError
-from synth.dem import (PRESETS, Craters, Dem, DemConfig, crater_shape, cumulative_density,
-                       fractal_relief, generate_dem, sample_craters, stamp_crater, stamp_craters)
+from synth.craters import (Craters, crater_shape, cumulative_density, sample_craters, stamp_crater,
+                           stamp_craters)
+from synth.dem import Dem, generate_dem
+from synth.dem_config import PRESETS, DemConfig
+from synth.relief import fractal_relief
 
 FLAT = DemConfig(relief_rms_m=0.0, basin_count=0, massif_count=0, crater_density=0.0)
 

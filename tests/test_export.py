@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from nacbase.errors import OutputError
-from nacmosaic.match.loftr import CoarseFeatures, coarse_confidence_rows
-from nacmosaic.models import read_manifest, sha256_file
+from nacmosaic.match.dual_softmax import CoarseFeatures, coarse_confidence_rows
+from nacmosaic.match.manifest import read_model_manifest, sha256_file
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.export import export_onnx, output_paths
 from training.model import build_model, coarse_matches
@@ -83,7 +83,7 @@ def test_sidecar_records_checksums_and_conventions(exported, tmp_path):
     assert side["coarse_temperature"] == pytest.approx(model.config["match"]["temperature"])
     assert side["config"] == model.config and side["config_name"] == "tiny"
     assert max(side["parity_max_abs_diff"].values()) < 1e-4
-    manifest = read_manifest(paths["sidecar"])     # the app's reader understands it
+    manifest = read_model_manifest(paths["sidecar"])     # the app's reader understands it
     manifest.verify()
     assert manifest.threshold == pytest.approx(model.config["match"]["thr"])
     with pytest.raises(OutputError):
@@ -109,7 +109,7 @@ def test_cli_export_errors(exported, tmp_path):
 def test_position_encoding_equals_kornia(d_model, fix):
     from kornia.feature.loftr.utils.position_encoding import PositionEncodingSine
 
-    from training.model import SinePositionEncoding
+    from training.transformer import SinePositionEncoding
 
     x = torch.randn(1, d_model, 7, 11)
     assert torch.equal(SinePositionEncoding(d_model, fix)(x), PositionEncodingSine(d_model, temp_bug_fix=fix)(x))

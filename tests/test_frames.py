@@ -10,8 +10,8 @@ import rasterio
 from affine import Affine
 
 from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
-from nacmosaic.frames import (Sun, frame_stats, open_frame, open_frames, read_sun_csv, read_window,
-                              source_coords, sun_from_tags)
+from nacmosaic.frames import frame_stats, open_frame, open_frames, read_window, source_coords
+from nacmosaic.sun import FrameSun, read_sun_csv, sun_from_tags
 
 
 
@@ -43,15 +43,15 @@ def test_open_geotiff_reads_header_and_sun_tags(tmp_path):
     f = open_frame(p)
     assert (f.width, f.height, f.dtype) == (60, 40, "uint16")
     assert f.georeferenced and f.pixel_size == pytest.approx(1.5)
-    assert f.sun == Sun(330.0, 2.5, "label")
+    assert f.sun == FrameSun(330.0, 2.5, "label")
 
 
 def test_sun_from_nested_isis_style_label():
     label = {"IsisCube": {"Core": {}, "Mapping": {"ProjectionName": "PolarStereographic"}},
              "Instrument": {"IncidenceAngle": {"value": 84.0, "unit": "DEGREE"},
                             "SubSolarAzimuth": {"value": 190.0, "unit": "DEGREE"}}}
-    assert sun_from_tags(label) == Sun(190.0, 6.0, "label")
-    assert sun_from_tags({"INCIDENCE_ANGLE": "86.0 <DEG>", "SUB_SOLAR_AZIMUTH": "12.5 <DEG>"}) == Sun(12.5, 4.0, "label")
+    assert sun_from_tags(label) == FrameSun(190.0, 6.0, "label")
+    assert sun_from_tags({"INCIDENCE_ANGLE": "86.0 <DEG>", "SUB_SOLAR_AZIMUTH": "12.5 <DEG>"}) == FrameSun(12.5, 4.0, "label")
     assert sun_from_tags({"INCIDENCE_ANGLE": "86"}) is None  # azimuth missing: unknown
 
 
@@ -60,7 +60,7 @@ def test_sun_sidecar_csv(tmp_path):
     csv = tmp_path / "sun.csv"
     csv.write_text("file,azimuth_deg,elevation_deg\nb.tif,45,3.5\n")
     f = open_frames([p], csv)[0]
-    assert f.sun == Sun(45.0, 3.5, "sidecar")
+    assert f.sun == FrameSun(45.0, 3.5, "sidecar")
     bad = tmp_path / "bad.csv"
     bad.write_text("file,azimuth_deg,elevation_deg\nb.tif,45,95\n")
     with pytest.raises(InputError, match="bad.csv"):

@@ -1,4 +1,5 @@
-"""Robust transform estimation, warping into the grid, and pairwise registration."""
+"""Robust transform estimation (nacmosaic.transforms), warping into the grid (nacmosaic.warp), and
+pairwise registration (nacmosaic.register)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,12 @@ from scipy.ndimage import gaussian_filter
 
 from nacbase.errors import InputError
 from nacmosaic.frames import open_frame
-from nacmosaic.geometry import (MODELS, RegistrationConfig, apply, check_model, estimate, fit, register_pair,
-                                residuals, warp_to_grid)
+from nacmosaic.grid import mosaic_grid
 from nacmosaic.match.base import get_matcher
-from nacmosaic.overlap import footprint, mosaic_grid, overlap_pairs
+from nacmosaic.overlap import footprint, overlap_pairs
+from nacmosaic.register import RegistrationConfig, register_pair
+from nacmosaic.transforms import MODELS, apply, check_model, estimate, fit, residuals
+from nacmosaic.warp import warp_to_grid
 
 
 def _true(model):
@@ -50,7 +53,7 @@ def test_estimate_gives_up_on_noise_and_too_few_points():
     assert h is None and not inl.any()
     h, inl = estimate(rng.uniform(0, 500, (200, 2)), rng.uniform(0, 500, (200, 2)), "translation", 1.0)
     assert h is None or inl.sum() < 10
-    with pytest.raises(InputError, match="--model"):
+    with pytest.raises(InputError, match="^model 'spline'"):
         check_model("spline")
 
 
@@ -154,3 +157,22 @@ def test_warp_reprojects_a_frame_from_another_crs(tmp_path):
     inner = (slice(2, -2), slice(2, -2))
     assert wb.valid[inner].all()
     assert np.allclose(wa.values[inner], wb.values[inner], atol=0.6)
+
+
+def test_place_pair_recovers_a_shift_and_rejects_too_few_inliers():
+    from nacmosaic.register import accept_pair, place_pair
+
+    rng = np.random.default_rng(3)
+    p0 = rng.uniform(0, 400, (200, 2))
+    p1 = p0 + (7.5, -3.25) + rng.normal(0, 0.1, p0.shape)
+    h1 = place_pair(p0, p1, (0, 0, 400, 400), (0, 0, 400, 400))
+    assert h1 is not None
+    # frame 1's correction maps its points back onto frame 0's
+    assert np.abs(apply(h1, p1) - p0).mean() < 0.1
+    config = RegistrationConfig()
+    assert place_pair(p0[:20], p1[:20], (0, 0, 400, 400), (0, 0, 400, 400), config) is None
+    verdict = accept_pair(np.eye(3), p0[:20], p0[:20], config)
+    assert not verdict.accepted and verdict.short_of_inliers and "too few inliers (20 < 25)" in verdict.reason
+    far = accept_pair(_true("translation"), p0, apply(_true("translation"), p0), config, max_shift_px=5,
+                      shift_at=(200, 200))
+    assert not far.accepted and "exceeds the search margin" in far.reason

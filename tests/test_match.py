@@ -16,12 +16,16 @@ import cv2
 import numpy as np
 import pytest
 
-from nacbase.errors import InputError, ModelError
+from dataclasses import replace
+
+from nacbase.errors import InputError, ModelError, ParameterError
 from nacmosaic.match.base import get_matcher
-from nacmosaic.match.loftr import (DENSE_MAX_FINE_STD, CoarseFeatures, LoftrOnnxMatcher, coarse_confidence_rows,
-                                   dual_softmax_best, prepare_pair, select_coarse_matches,
-                                   select_matches_from_features, shift_pair, working_size)
-from nacmosaic.models import find_manifest, read_manifest, sha256_file, write_manifest
+from nacmosaic.match.coarse_selection import select_coarse_matches, select_matches_from_features
+from nacmosaic.match.dual_softmax import CoarseFeatures, coarse_confidence_rows, dual_softmax_best
+from nacmosaic.match.loftr_onnx import LoftrOnnxMatcher
+from nacmosaic.match.loftr_prepare import prepare_pair, shift_pair, working_size
+from nacmosaic.match.manifest import find_model_manifest, read_model_manifest, sha256_file, write_model_manifest
+from nacmosaic.match.options import DENSE_MAX_FINE_STD, LoftrOptions
 
 PATCH_TEMPERATURE = 0.02
 SHIFT = (10.0, -6.0)  # image1 = image0 content moved by (+10, -6) px: x1 = x0 + 10, y1 = y0 - 6
@@ -98,9 +102,9 @@ def build_patch_model(folder: Path, name: str = "patch") -> Path:
                                                   "b_ids": {0: "m"}, "i_ids": {0: "m"}, "j_ids": {0: "m"},
                                                   "expec_f": {0: "m"}})
     manifest = folder / f"{name}.json"
-    write_manifest(manifest, coarse_path, fine_path, name=name, coarse_stride=8, fine_stride=2,
-                   fine_window=5, coarse_offset=0.0, threshold=0.2, border_rm=1, version=2,
-                   coarse_output="features", coarse_temperature=PATCH_TEMPERATURE)
+    write_model_manifest(manifest, coarse_path, fine_path, name=name, coarse_stride=8, fine_stride=2,
+                         fine_window=5, coarse_offset=0.0, threshold=0.2, border_rm=1,
+                         coarse_temperature=PATCH_TEMPERATURE)
     return manifest
 
 
@@ -138,16 +142,16 @@ def test_max_fine_std_needs_a_fine_stage_that_reports_std(patch_model):
     im0, im1 = shifted_pair()
     assert len(NoStd(patch_model).match(im0, im1)) > 100
     with pytest.raises(ModelError, match="returns no std"):
-        NoStd(patch_model, max_fine_std=0.9).match(im0, im1)
-    with pytest.raises(InputError, match="must be positive"):
-        LoftrOnnxMatcher(patch_model, max_fine_std=-1)
+        NoStd(patch_model, LoftrOptions(max_fine_std=0.9)).match(im0, im1)
+    with pytest.raises(ParameterError, match="max_fine_std must be positive"):
+        LoftrOnnxMatcher(patch_model, LoftrOptions(max_fine_std=-1))
 
 
 def test_onnx_maps_back_to_full_resolution(patch_model):
     im0, im1 = shifted_pair()
     up0 = cv2.resize(im0, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
     up1 = cv2.resize(im1, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
-    m = LoftrOnnxMatcher(patch_model, max_size=192).match(up0, up1)  # working size = half the input
+    m = LoftrOnnxMatcher(patch_model, LoftrOptions(max_size=192)).match(up0, up1)  # working size = half the input
     assert m.info["working_shape"] == (160, 192)
     assert_recovers_shift(m, (2 * SHIFT[0], 2 * SHIFT[1]), tol=1.0, min_matches=100)
     # working point 8c maps to (8c + 0.5) * 2 - 0.5 in the input grid
@@ -278,21 +282,21 @@ def test_checksum_mismatch_and_corrupt_model(patch_model, tmp_path):
 
 def test_manifest_lookup(patch_model, tmp_path):
     coarse = patch_model.parent / "patch.coarse.onnx"
-    assert find_manifest(coarse) == patch_model
-    assert find_manifest(patch_model.parent) == patch_model
-    assert read_manifest(patch_model).border_rm == 1
+    assert find_model_manifest(coarse) == patch_model
+    assert find_model_manifest(patch_model.parent) == patch_model
+    assert read_model_manifest(patch_model).border_rm == 1
     lonely = tmp_path / "lonely.onnx"
     lonely.write_bytes(b"x")
     with pytest.raises(ModelError, match="no model manifest"):
-        find_manifest(lonely)
+        find_model_manifest(lonely)
     with pytest.raises(ModelError, match="not found"):
-        find_manifest(tmp_path / "missing.onnx")
+        find_model_manifest(tmp_path / "missing.onnx")
 
 
 def test_missing_bundled_model_is_clear(monkeypatch, tmp_path):
-    import nacmosaic.models as models
+    import nacmosaic.match.manifest as manifest
 
-    monkeypatch.setattr(models, "MODELS_DIR", tmp_path)
+    monkeypatch.setattr(manifest, "MODELS_DIR", tmp_path)
     with pytest.raises(ModelError, match="no bundled LoFTR model is installed"):
         get_matcher("loftr")
 
@@ -313,7 +317,7 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     pair = prepare_pair(im0, im1)
     t0, t1 = torch.from_numpy(pair.tensor0), torch.from_numpy(pair.tensor1)
     # one-way fine refinement (the default), as the model's forward(); two-way is checked at the end
-    onnx_matcher = LoftrOnnxMatcher(info["sidecar"], threshold=0.0, symmetric_fine=False)
+    onnx_matcher = LoftrOnnxMatcher(info["sidecar"], LoftrOptions(threshold=0.0, two_way_fine=False))
     border = model.config["match"]["border_rm"]
 
     # 1. the numpy selection is the model's selection, on the same confidence matrix
@@ -341,14 +345,14 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     assert np.allclose(got.confidence[a], ref["confidence"].numpy()[b], atol=1e-5)
     # the torch matcher (ckpt:PATH in eval) shares the glue and agrees too
     save_checkpoint(tmp_path / "tiny.pt", model)
-    torch_matcher = TorchLoftrMatcher.from_checkpoint(tmp_path / "tiny.pt", threshold=0.0, symmetric_fine=False)
+    torch_matcher = TorchLoftrMatcher.from_checkpoint(tmp_path / "tiny.pt", LoftrOptions(threshold=0.0))
     again = torch_matcher.match(im0, im1)
     assert abs(len(again) - len(got)) <= 2
 
-    # 4. two-way refinement (symmetric_fine): the offset is the inverse-variance mean of e01 and
+    # 4. two-way refinement (two_way_fine): the offset is the inverse-variance mean of e01 and
     # -e10, e10 the torch fine stage with the images' roles exchanged, and image1's point sits
     # 4 px * offset from its cell
-    both = LoftrOnnxMatcher(info["sidecar"], threshold=0.0, symmetric_fine=True)
+    both = LoftrOnnxMatcher(info["sidecar"], LoftrOptions(threshold=0.0, two_way_fine=True))
     coarse, state = both._run_coarse(pair.tensor0, pair.tensor1)
     ii, jj, _ = both.coarse_matches(pair, coarse)
     offsets, std = both.fine_refine(state, ii, jj)
@@ -371,8 +375,7 @@ def test_onnx_matches_torch_tiny_model(tmp_path):
     # 5. max_fine_std drops exactly the matches whose larger std of the two ways exceeds it
     assert np.allclose(std, np.maximum(r01[:, 2], r10[:, 2]), atol=1e-4)
     limit = float(np.median(std))
-    both.max_fine_std = limit
-    sharp = both.match(im0, im1)
+    sharp = both.with_options(replace(both.options, max_fine_std=limit)).match(im0, im1)
     kept = {tuple(p) for p in sharp.points0}
     std_at = {(8 * (i % 16), 8 * (i // 16)): v for i, v in zip(ii, std)}
     wanted = {tuple(p) for p in two_way.points0 if std_at[tuple(p)] <= limit}
@@ -398,7 +401,8 @@ def test_grid_shifts_pool_matches_from_half_cell_shifted_grids(patch_model):
     im0, im1 = shifted_pair()
     mask0 = np.ones(im0.shape, bool)
     mask0[:, :96] = False
-    runs = {n: LoftrOnnxMatcher(patch_model, grid_shifts=n).match(im0, im1, mask0=mask0) for n in (1, 2, 4)}
+    runs = {n: LoftrOnnxMatcher(patch_model, LoftrOptions(grid_shifts=n)).match(im0, im1, mask0=mask0)
+            for n in (1, 2, 4)}
     phases = {n: {tuple(p) for p in m.points0 % 8} for n, m in runs.items()}
     assert phases == {1: {(0, 0)}, 2: {(0, 0), (4, 4)}, 4: {(0, 0), (4, 4), (4, 0), (0, 4)}}
     one = runs[1]
@@ -412,15 +416,74 @@ def test_grid_shifts_pool_matches_from_half_cell_shifted_grids(patch_model):
         assert np.array_equal(m.points0[base], one.points0) and np.array_equal(m.points1[base], one.points1)
     assert 3.5 * len(one) <= len(runs[4]) <= 4.5 * len(one)
     assert runs[4].info["grid_shifts"] == 4 and runs[4].info["coarse_matches"] >= len(runs[4])
-    with pytest.raises(InputError, match="must be 1, 2 or 4"):
-        LoftrOnnxMatcher(patch_model, grid_shifts=3)
+    with pytest.raises(ParameterError, match="grid_shifts must be 1, 2 or 4"):
+        get_matcher(f"onnx:{patch_model}", grid_shifts=3)
     # the dense variant (build's retry of a pair short of inliers) shares the model and matches as
     # a matcher made with its settings; the original keeps its own
     base = LoftrOnnxMatcher(patch_model)
     dense = base.dense_variant()
-    assert (dense.grid_shifts, dense.symmetric_fine, dense.max_fine_std) == (4, True, DENSE_MAX_FINE_STD)
-    assert (base.grid_shifts, base.symmetric_fine, base.max_fine_std) == (1, False, None)
-    assert dense._coarse is base._coarse
-    made = LoftrOnnxMatcher(patch_model, grid_shifts=4, symmetric_fine=True, max_fine_std=DENSE_MAX_FINE_STD)
+    assert (dense.grid_shifts, dense.options.two_way_fine, dense.options.max_fine_std) == (4, True, DENSE_MAX_FINE_STD)
+    assert (base.grid_shifts, base.options.two_way_fine, base.options.max_fine_std) == (1, False, None)
+    assert dense._coarse is base._coarse and dense.dense_variant() is None  # already dense: no further retry
+    made = LoftrOnnxMatcher(patch_model, LoftrOptions(grid_shifts=4, two_way_fine=True,
+                                                      max_fine_std=DENSE_MAX_FINE_STD))
     a, b = dense.match(im0, im1, mask0=mask0), made.match(im0, im1, mask0=mask0)
     assert len(a) > 0 and np.array_equal(a.points0, b.points0) and np.array_equal(a.points1, b.points1)
+
+
+def test_factories_refuse_unknown_options(patch_model):
+    """An option a matcher does not take is an error naming it, never silently dropped."""
+    with pytest.raises(ParameterError, match="symmetric_fine is not a LoFTR option") as err:
+        get_matcher(f"onnx:{patch_model}", symmetric_fine=True)
+    assert err.value.parameter == "symmetric_fine"
+    with pytest.raises(ParameterError, match="max_size is not an option of the sift matcher"):
+        get_matcher("sift", max_size=1024)
+    assert get_matcher("sift", ratio=0.7).ratio == 0.7
+    # None takes the default (the model's threshold and border)
+    m = get_matcher(f"onnx:{patch_model}", threshold=None, max_size=512)
+    assert (m.options.threshold, m.options.border_rm, m.options.max_size) == (0.2, 1, 512)
+
+
+@pytest.mark.parametrize("field,value,problem", [("threshold", 1.0, "must lie in [0, 1)"),
+                                                 ("max_fine_std", 0.0, "must be positive"),
+                                                 ("grid_shifts", 3, "must be 1, 2 or 4"),
+                                                 ("border_rm", -1, "must be a non-negative"),
+                                                 ("max_size", 0, "must be a positive")])
+def test_loftr_options_name_the_bad_field(field, value, problem):
+    with pytest.raises(ParameterError) as err:
+        LoftrOptions(**{field: value})
+    assert err.value.parameter == field and problem in err.value.problem
+
+
+def test_dense_recipe_and_the_matchers_without_one():
+    from nacmosaic.match.options import DEFAULT_MAX_FINE_STD, DENSE_GRID_SHIFTS
+
+    dense = LoftrOptions(max_size=640, threshold=0.3).dense_variant()
+    assert dense == LoftrOptions(max_size=640, threshold=0.3, two_way_fine=True,
+                                 max_fine_std=DENSE_MAX_FINE_STD, grid_shifts=DENSE_GRID_SHIFTS)
+    # +sharp on the plain grid takes the plain grid's limit
+    assert LoftrOptions().with_sharp_fine().max_fine_std == DEFAULT_MAX_FINE_STD
+    sift = get_matcher("sift")
+    assert sift.dense_variant() is None and sift.grid_shifts == 1
+
+
+def test_manifest_writer_reproduces_the_bundled_manifest(tmp_path):
+    """Written from the bundled manifest's own fields, the writer's manifest reads back the same
+    (the one reader and the one writer agree on the schema), with the graphs' sha256 unchanged."""
+    from nacmosaic.match.manifest import bundled_manifest_path
+
+    bundled = read_model_manifest(find_model_manifest(None))
+    assert bundled_manifest_path() == bundled.path
+    for graph in (bundled.coarse, bundled.fine):
+        (tmp_path / graph.name).symlink_to(graph)
+    meta = {k: v for k, v in bundled.meta.items()
+            if k not in ("format", "version", "name", "coarse_output", "coarse_temperature", "coarse_stride",
+                         "fine_stride", "fine_window", "coarse_offset", "threshold", "border_rm")}
+    again = write_model_manifest(
+        tmp_path / "loftr.json", tmp_path / bundled.coarse.name, tmp_path / bundled.fine.name, name=bundled.name,
+        config=bundled.config, coarse_temperature=bundled.meta["coarse_temperature"],
+        coarse_stride=bundled.coarse_stride, fine_stride=bundled.fine_stride, fine_window=bundled.fine_window,
+        coarse_offset=bundled.coarse_offset, threshold=bundled.threshold, border_rm=bundled.border_rm, meta=meta)
+    moved = {"path": again.path, "coarse": again.coarse, "fine": again.fine}
+    assert replace(bundled, **moved) == again
+    again.verify()

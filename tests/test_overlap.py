@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pyproj
 import pytest
 from affine import Affine
@@ -11,7 +12,8 @@ from rasterio.crs import CRS
 
 from nacbase.errors import InputError
 from nacmosaic.frames import Frame
-from nacmosaic.overlap import (connected_groups, footprint, isolated_frames, mosaic_grid, overlap_pairs)
+from nacmosaic.grid import mosaic_grid
+from nacmosaic.overlap import connected_groups, footprint, isolated_frames, overlap_pairs
 
 LUNAR = CRS.from_wkt(pyproj.CRS("IAU_2015:30135").to_wkt())
 
@@ -33,7 +35,7 @@ def test_grid_covers_frames_on_first_frames_lattice():
     assert fb.x1 - fb.x0 == pytest.approx(200)  # 100 px of 3 m = 200 grid px of 1.5 m
     g2 = mosaic_grid([a, b], res=3.0, margin_m=30.0)
     assert g2.res == 3.0 and footprint(a, g2).x0 == pytest.approx(10)
-    with pytest.raises(InputError, match="--res"):
+    with pytest.raises(InputError, match="^res "):
         mosaic_grid([a], res=-1.0)
 
 
@@ -68,3 +70,15 @@ def test_connected_groups():
     groups = connected_groups(6, [(0, 1), (1, 2), (4, 5)])
     assert groups == [[0, 1, 2], [4, 5], [3]]
     assert connected_groups(2, []) == [[0], [1]]
+
+
+def test_frame_to_grid_and_back_follow_the_pixel_centre_convention():
+    from nacmosaic.grid import frame_to_grid, grid_to_frame
+
+    a = _frame("a", 0.0, 0.0)
+    b = _frame("b", 30.0, -15.0)  # 20 px right, 10 px down of a at 1.5 m/px
+    g = mosaic_grid([a, b])
+    pts = np.array([[0.0, 0.0], [10.25, 3.5], [-0.5, -0.5]])
+    np.testing.assert_allclose(frame_to_grid(b, g, pts) - frame_to_grid(a, g, pts), [[20, 10]] * 3, atol=1e-9)
+    gx, gy = grid_to_frame(b, g, *frame_to_grid(b, g, pts).T)
+    np.testing.assert_allclose(np.stack([gx, gy], 1), pts, atol=1e-9)

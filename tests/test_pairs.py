@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nacbase.errors import InputError, OutputError
-from synth.dataset import load_dataset, masked_shadow
+from nacbase.errors import InputError, OutputError, ParameterError
+from synth.dataset import load_dataset
 from synth.dem import generate_dem
+from synth.ground_truth import masked_shadow
 from synth.pairs import (ANCHOR_SUNS, OBSERVATION_SUNS, OrthoPairConfig, Window, anchor_window_grid,
                          cut_ortho_pair, overlapping_windows, plan_ortho_pair, random_window, render_map,
                          render_map_stack, write_ortho_pairs)
@@ -53,11 +54,16 @@ def test_anchor_grid_tiles_the_map_without_overlap():
     assert min(g.col for g in grid) == 22
 
 
-def test_window_larger_than_map_is_an_input_error():
-    with pytest.raises(InputError, match="--window"):
+def test_window_larger_than_map_is_a_parameter_error():
+    with pytest.raises(ParameterError, match="^window 128x96 is larger than the 100x100 map"):
         anchor_window_grid((100, 100), (128, 96))
-    with pytest.raises(InputError, match="--window"):
+    with pytest.raises(ParameterError, match="^window 640x480 is larger") as err:
         OrthoPairConfig(window=(640, 480)).validate((256, 256))
+    assert err.value.parameter == "window"
+    with pytest.raises(ParameterError, match="^n_correspondences must be >= 0"):
+        OrthoPairConfig(window=WINDOW, n_correspondences=-1).validate((256, 256))
+    with pytest.raises(ParameterError, match="^observation_suns holds a sun elevation of 95.0 deg"):
+        small_config(observation_suns=((0.0, 95.0),)).validate((256, 256))
 
 
 def test_overlapping_windows_respects_threshold():

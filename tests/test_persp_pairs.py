@@ -1,14 +1,16 @@
 """Perspective pair datasets: warping by depth + pose reproduces the other view, correspondences
-avoid shadows and agree with synth.perspective, camera sampling, determinism and resume."""
+avoid shadows and agree with synth.view_mapping, camera sampling, determinism and resume."""
 
 import numpy as np
 import pytest
 
 from nacbase.errors import InputError, OutputError
-from synth.dataset import bilinear, load_dataset, masked_shadow
+from synth.camera import PinholeCamera
+from synth.dataset import load_dataset
 from synth.dem import generate_dem
+from synth.ground_truth import bilinear, masked_shadow
 from synth.persp_pairs import CAM0_SUN, FRAME_SUNS, PerspPairConfig, write_persp_pairs
-from synth.perspective import PinholeCamera, correspondences
+from synth.view_mapping import correspondences
 
 W, H = 96, 72
 
@@ -35,7 +37,7 @@ def test_protocol_constants():
     assert sorted({s.elevation_deg for s in FRAME_SUNS}) == [2, 4, 6]
     assert sorted({s.azimuth_deg for s in FRAME_SUNS}) == list(range(0, 360, 45))
     assert PerspPairConfig.for_set("b").max_angle_deg == 45 and PerspPairConfig.for_set("A").max_angle_deg == 15
-    with pytest.raises(InputError, match="--set"):
+    with pytest.raises(InputError, match="set_name"):
         PerspPairConfig.for_set("C")
 
 

@@ -1,4 +1,5 @@
-"""Perspective renderer: camera model, ray casting, agreement with ortho, view-to-view mapping."""
+"""Perspective renderer: camera model (synth.camera), ray casting (synth.raycast), agreement with
+ortho, view-to-view mapping (synth.view_mapping)."""
 
 from __future__ import annotations
 
@@ -9,9 +10,11 @@ import pytest
 from scipy.ndimage import binary_dilation, gaussian_filter
 
 from nacbase.errors import InputError
-from synth.perspective import (PerspectiveRender, PinholeCamera, _bilinear, correspondences,
-                               nadir_position, raycast, render_perspective)
+from synth.camera import PinholeCamera
+from synth.perspective import PerspectiveRender, render_perspective
+from synth.raycast import bilinear_clamped, nadir_position, raycast
 from synth.render import Sun, render_ortho
+from synth.view_mapping import correspondences
 
 PS = 10.0
 SMALL = dict(hfov_deg=60.0, width=160, height=120)
@@ -93,7 +96,7 @@ def test_nadir_over_flat_plane_matches_ortho_footprint():
     yy, xx = np.mgrid[0:120, 0:160].astype(np.float64)
     gx = pos[0] + (xx - cam.K[0, 2]) * 1200.0 / f
     gy = pos[1] - (yy - cam.K[1, 2]) * 1200.0 / f
-    expect = _bilinear(ortho.radiance, (gx / PS).ravel(), (-gy / PS).ravel()).reshape(120, 160)
+    expect = bilinear_clamped(ortho.radiance, (gx / PS).ravel(), (-gy / PS).ravel()).reshape(120, 160)
     np.testing.assert_allclose(pr.radiance, expect, rtol=1e-4, atol=1e-6)
     assert pr.radiance.std() > 0.05 * pr.radiance.mean()  # the texture is really there
 
@@ -121,7 +124,7 @@ def test_raycast_hits_surface_and_sky_is_invalid():
     valid = np.isfinite(depth)
     assert valid.any() and not valid[0].any()
     p = pts[valid]
-    surf = _bilinear(h, p[:, 0] / PS, -p[:, 1] / PS)
+    surf = bilinear_clamped(h, p[:, 0] / PS, -p[:, 1] / PS)
     assert np.abs(p[:, 2] - surf).max() < 0.05
     r = render_perspective(h, PS, cam, Sun(0, 10))
     assert (r.image[~r.valid] == 0).all() and not r.shadow[~r.valid].any()
@@ -176,7 +179,7 @@ def test_two_views_warp_into_each_other():
     i1 = np.rint(xy1[keep]).astype(int)
     keep[keep] &= ~shade1[i1[:, 1], i1[:, 0]]
     assert keep.sum() > 5000
-    warped = _bilinear(r1.radiance, xy1[keep, 0], xy1[keep, 1])
+    warped = bilinear_clamped(r1.radiance, xy1[keep, 0], xy1[keep, 1])
     ref = r0.radiance[i0[keep, 1], i0[keep, 0]]
     err = np.abs(warped - ref)
     scale = np.percentile(ref, 95)
@@ -185,7 +188,7 @@ def test_two_views_warp_into_each_other():
     # A wrong pose breaks it: the check above can fail.
     _, bad, vb = correspondences(r0.depth, cam0, cam1, xy0=xy0[keep] + [0.0, 3.0])
     ok = vb & np.isfinite(bad).all(axis=1)
-    wrong = np.abs(_bilinear(r1.radiance, bad[ok, 0], bad[ok, 1]) - ref[ok])
+    wrong = np.abs(bilinear_clamped(r1.radiance, bad[ok, 0], bad[ok, 1]) - ref[ok])
     assert np.median(wrong) > 3 * np.median(err)
 
 

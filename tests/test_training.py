@@ -2,16 +2,20 @@
 same run, bad checkpoints and configs give one-line errors."""
 
 import csv
+import json
 
 import pytest
 import torch
 from typer.testing import CliRunner
 
-from nacbase.errors import InputError, ModelError, OutputError
+from nacbase.errors import ModelError, OutputError, ParameterError
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.data import DataConfig, MapPairSource, procedural_maps, validation_pairs
+from training.data import DataConfig, validation_pairs
 from training.model import MODEL_CONFIGS, build_model, count_parameters
-from training.train import TrainConfig, lr_factor, train
+from training.schedule import lr_factor
+from training.sources import MapPairSource, procedural_maps
+from training.train import train
+from training.train_config import TrainConfig
 
 DCFG = DataConfig(crop=64, dem_shape=(160, 160), train_seeds=(1,), val_seed=2, min_matches=8)
 
@@ -154,10 +158,30 @@ def test_cli_train_synth(tmp_path):
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert (out / "last.pt").is_file() and (out / "val.csv").is_file()
+    assert result.output.strip().endswith(f"stopped at step 3; checkpoint {out / 'last.pt'}")
+    # each option sets its config field; every option left out keeps the config's default
+    recorded = json.loads((out / "config.json").read_text())
+    given = {"out": str(out), "model": "tiny", "steps": 3, "batch": 2, "val_pairs": 1, "val_crop": 64,
+             "val_every": 3, "threads": 1}
+    data = {"crop": 64, "dem_shape": [160, 160], "train_seeds": [1], "val_seed": 2,
+            "cache_dir": str(tmp_path.resolve() / ".render-cache")}
+    expected = json.loads(TrainConfig(**given, data_config=DataConfig(**{**data, "dem_shape": (160, 160),
+                                                                          "train_seeds": (1,)})).record())
+    assert recorded == expected
+    assert {k: recorded[k] for k in given} == given
+    assert {k: recorded["data_config"][k] for k in data} == data
     again = CliRunner().invoke(app, args)
-    assert again.exit_code == 1 and "--resume" in again.output
-    bad = CliRunner().invoke(app, ["train-synth", "--out", str(tmp_path / "b"), "--config", "huge"])
-    assert bad.exit_code == 1 and "--config" in bad.output
+    assert again.exit_code == 1 and "already holds a run (last.pt); resume it" in again.output
+    # a config field's error names the flag that sets it
+    for flags, message in ((["--config", "huge"], "Error: --config 'huge' is not a model config"),
+                           (["--hard-fraction", "2"], "Error: --hard-fraction must lie in [0, 1] (got 2.0)"),
+                           (["--crop", "60"], "Error: --crop must be a multiple of 8"),
+                           (["--dem-size", "100", "--crop", "128"], "Error: --dem-size (100, 100) is too small"),
+                           (["--val-seed", "1", "--train-seeds", "1"], "Error: --val-seed 1 is also a training seed"),
+                           (["--max-fine-matches", "0"], "Error: --max-fine-matches must be at least 1 (got 0)")):
+        bad = CliRunner().invoke(app, ["train-synth", "--out", str(tmp_path / "b"), *flags])
+        assert bad.exit_code == 1 and message in bad.output, bad.output
+    assert not (tmp_path / "b").exists()
 
 
 def test_map_pairs_follow_their_ground_truth_shift():
@@ -190,8 +214,9 @@ def test_map_pairs_follow_their_ground_truth_shift():
 def test_dataset_pairs_agree_with_the_dataset_correspondences(tmp_path):
     import numpy as np
 
-    from synth.pairs import DemSpec, OrthoPairConfig, write_ortho_pairs
-    from training.data import DatasetPairSource
+    from synth.dem_source import DemSpec
+    from synth.pairs import OrthoPairConfig, write_ortho_pairs
+    from training.sources import DatasetPairSource
 
     out = write_ortho_pairs(tmp_path / "ds", DemSpec((192, 192), seed=4), 2,
                             OrthoPairConfig(window=(96, 80), n_correspondences=32, shadow_opening=0), seed=0)
@@ -217,7 +242,7 @@ def test_dataset_pairs_agree_with_the_dataset_correspondences(tmp_path):
 def test_black_level_augmentation_lifts_shadows_and_keeps_white():
     import numpy as np
 
-    from training.data import AugmentConfig, augment_image
+    from training.augment import AugmentConfig, augment_image
 
     image = np.array([[0.0, 0.5, 1.0]], np.float32)
     only_black = AugmentConfig(black_level=(0.05, 0.1), black_level_prob=1.0, gain=(1.0, 1.0), gamma=(1.0, 1.0),
@@ -239,7 +264,7 @@ def test_fine_heat_loss_trains_and_is_logged(tmp_path, pool):
     with open(run / "log.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and all(float(r["fine_ce"]) > 0 for r in rows)
-    with pytest.raises(Exception, match="fine-ce-weight"):
+    with pytest.raises(ParameterError, match=r"fine_ce_weight must be a non-negative number \(got -1.0\)"):
         TrainConfig(out=str(tmp_path / "bad"), model="tiny", loss=LossConfig(fine_ce_weight=-1.0)).validate()
 
 
@@ -263,7 +288,8 @@ def test_training_scalars_go_to_tensorboard_when_it_is_installed(tmp_path, pool)
 def test_hard_fraction_draws_pairs_at_least_90_deg_apart(pool):
     import numpy as np
 
-    from training.data import HARD_AZIMUTH_DEG, _az_diff, sample_batch
+    from training.data import HARD_AZIMUTH_DEG, sample_batch
+    from training.sources import _az_diff
 
     source, _ = pool
 
@@ -275,7 +301,7 @@ def test_hard_fraction_draws_pairs_at_least_90_deg_apart(pool):
     # the uniform draw over 12 observation azimuths against 4 anchors leaves many easy pairs
     assert share_hard(0.0, 0) < 0.8
     assert 0.0 < share_hard(0.5, 0) < 1.0
-    with pytest.raises(InputError, match="--hard-fraction 1.5"):
+    with pytest.raises(ParameterError, match=r"hard_fraction must lie in \[0, 1\] \(got 1.5\)"):
         TrainConfig(out="x", hard_fraction=1.5).validate()
 
 
@@ -283,7 +309,7 @@ def test_max_fine_matches_must_be_positive():
     from training.losses import LossConfig
 
     TrainConfig(out="x", loss=LossConfig(max_fine_matches=2048)).validate()
-    with pytest.raises(InputError, match="--max-fine-matches 0"):
+    with pytest.raises(ParameterError, match=r"max_fine_matches must be at least 1 \(got 0\)"):
         TrainConfig(out="x", loss=LossConfig(max_fine_matches=0)).validate()
 
 
@@ -312,5 +338,5 @@ def test_min_lit_fraction_decides_which_partly_lit_cells_are_matches(pool):
 
     assert gt_matches(0.5) == 0
     assert gt_matches(0.25) > 0
-    with pytest.raises(InputError, match="--min-lit-fraction 0"):
+    with pytest.raises(ParameterError, match=r"min_lit_fraction must lie in \(0, 1\] \(got 0.0\)"):
         TrainConfig(out="x", min_lit_fraction=0.0).validate()

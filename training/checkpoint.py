@@ -18,11 +18,17 @@ from typing import Any
 import torch
 
 from nacbase.atomic import atomic_output
-from nacbase.errors import ModelError
+from nacbase.errors import ModelError, ParameterError
 from training.model import MODEL_CONFIGS, LoFTRMatcher, build_model
 
 FORMAT = "nacmosaic-loftr"
 VERSION = 1
+#: coarse_offset of official LoFTR weights: their reference frame puts pixel centres at +0.5
+OFFICIAL_COARSE_OFFSET = -0.5
+#: longest reason quoted from torch's own error text, so the message stays on one line
+_REASON_CHARS = 160
+#: longest excerpt of a load_state_dict mismatch quoted (its first two lines)
+_MISMATCH_CHARS = 200
 
 
 def save_checkpoint(path: str | os.PathLike, model: LoFTRMatcher, optimizer: torch.optim.Optimizer | None = None,
@@ -48,7 +54,7 @@ def _load_problem(err: BaseException) -> str:
     if "central directory" in text or isinstance(err, (zipfile.BadZipFile, EOFError)):
         return "truncated or corrupt (incomplete zip archive)"
     first = text.splitlines()[0] if text else type(err).__name__
-    return first[:160]
+    return first[:_REASON_CHARS]
 
 
 def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
@@ -88,11 +94,12 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         offset = float(data.get("extra", {}).get("coarse_offset", 0.0))
     else:
         config, name = MODEL_CONFIGS["full"], "full"
-        offset = -0.5  # official LoFTR: pixel centres at +0.5 in its reference frame
+        offset = OFFICIAL_COARSE_OFFSET
     if expect_config is not None:
         want = MODEL_CONFIGS.get(expect_config) if isinstance(expect_config, str) else expect_config
         if want is None:
-            raise ModelError(f"--config {expect_config!r}: unknown model config")
+            raise ParameterError("expect_config", f"{expect_config!r} is not a model config (choose from "
+                                 f"{', '.join(MODEL_CONFIGS)})")
         if want != config:
             raise ModelError(f"{path}: checkpoint config {name!r} does not match the requested config "
                              f"{expect_config if isinstance(expect_config, str) else 'custom'!r}")
@@ -103,7 +110,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:
         first = str(err).strip().splitlines()
-        detail = " ".join(x.strip() for x in first[:2])[:200]
+        detail = " ".join(x.strip() for x in first[:2])[:_MISMATCH_CHARS]
         raise ModelError(f"{path}: weights do not match config {name!r} ({detail})") from None
     model.coarse_offset = offset
     model.eval()

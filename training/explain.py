@@ -11,7 +11,8 @@ what matching uses). Without a torch checkpoint only the confidence row is avail
 ONNX model), and the figure says so.
 
 Coordinates: the query point is (x, y) in full-resolution pixels of A, (0, 0) the centre of the
-top-left pixel; it is snapped to the nearest coarse cell (8-pixel grid of the working image).
+top-left pixel; it is snapped to the nearest coarse cell (the ``COARSE_STRIDE`` px grid of the
+working image). Heat maps are drawn over image B with each cell centred on its grid pixel.
 """
 
 from __future__ import annotations
@@ -23,9 +24,19 @@ import numpy as np
 import torch
 
 from nacbase.atomic import atomic_output, check_output_path
-from nacbase.errors import InputError
+from nacbase.errors import InputError, ParameterError
 from nacmosaic.match.files import read_raster
-from nacmosaic.match.loftr import prepare_pair
+from nacmosaic.match.loftr_prepare import PreparedPair, prepare_pair
+from nacmosaic.match.options import DEFAULT_MAX_SIZE
+from training.model import COARSE_STRIDE
+
+#: resolution of the figure (dots per inch), as the eval report's figures
+FIGURE_DPI = 110
+
+#: gamma of the heat maps' colour scale: a confident row is one hot cell among thousands near zero,
+#: and a square-root scale keeps its neighbourhood visible (the colour bar still reads in the
+#: map's own units)
+HEAT_GAMMA = 0.5
 
 
 def last_cross_layer(model) -> int:
@@ -73,6 +84,9 @@ def linear_attention_weights(layer, x: torch.Tensor, source: torch.Tensor, query
 
 def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: list[tuple[str, np.ndarray]],
           grid: tuple[int, int], stride: int, extent1: tuple[int, int], top: int, caption: str) -> None:
+    """Write the PNG ``out``: working image A with the query point (x, y working px), then one panel
+    per map (``(title, (L,) values)`` over the ``grid`` of B's cells, cut to ``extent1`` rows and
+    columns) over working image B, its ``top`` strongest cells circled and the strongest starred."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -89,12 +103,10 @@ def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: lis
         ax.imshow(image1, cmap="gray")
         # a cell centred on pixel stride*c covers [stride*c - stride/2, stride*c + stride/2]
         ext = (-stride / 2, heat.shape[1] * stride - stride / 2, heat.shape[0] * stride - stride / 2, -stride / 2)
-        # a confident row is one hot cell among thousands near zero: a square-root colour scale
-        # keeps its neighbourhood visible; the colour bar still reads in the map's own units
         finite = heat[np.isfinite(heat)]
         vmax = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
         im = ax.imshow(heat, cmap="jet", alpha=0.5, extent=ext, interpolation="nearest",
-                       norm=PowerNorm(0.5, vmin=0.0, vmax=vmax))
+                       norm=PowerNorm(HEAT_GAMMA, vmin=0.0, vmax=vmax))
         flat = np.where(np.isfinite(heat), heat, -np.inf).ravel()
         best = np.argsort(flat)[::-1][:top]
         ys, xs = np.divmod(best, heat.shape[1])
@@ -111,36 +123,24 @@ def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: lis
     fig.suptitle(caption, fontsize=9)
     fig.tight_layout()
     with atomic_output(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
     plt.close(fig)
 
 
-def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[float, float],
-            out: str | os.PathLike, checkpoint: str | os.PathLike | None = None, model_path=None,
-            max_size: int = 1024, top: int = 50, overwrite: bool = False) -> dict:
-    """Write the attention figure for ``point`` (x, y full-resolution pixels of ``path0``).
-
-    With ``checkpoint`` (a torch checkpoint): linear-attention weights of the last coarse cross layer
-    and the confidence row; without: the confidence row of the ONNX model (``model_path`` or the
-    bundled one). Returns the query cell, its working-image position and the top locations in
-    ``path1`` (full-resolution pixels). ``max_size`` defaults to ``nacmosaic match``'s, so the figure
-    shows the working image that matching used."""
-    out = check_output_path(out, [path0, path1], overwrite)
-    if top < 1:
-        raise InputError(f"--top {top} must be at least 1")
-    a = read_raster(path0, max_size=max_size)
-    b = read_raster(path1, max_size=max_size)
+def query_cell(pair: PreparedPair, scale: tuple[float, float], point: tuple[float, float]) -> tuple[int, int]:
+    """``(col, row)`` of the coarse cell of working image0 nearest ``point`` (x, y full-resolution
+    pixels, centre convention); ``scale`` is the raster's full-resolution / read-image factor."""
     x, y = point
-    h0, w0 = a.full_shape
-    if not (-0.5 <= x < w0 - 0.5 and -0.5 <= y < h0 - 0.5):
-        raise InputError(f"--point {x:g},{y:g} lies outside {Path(path0).name} ({w0}x{h0} pixels)")
-    pair = prepare_pair(a.data, b.data, a.mask, b.mask, max_size=max_size, stride=8)
-    stride = 8
-    sx, sy = a.scale[0] * pair.scale0[0], a.scale[1] * pair.scale0[1]
+    sx, sy = scale[0] * pair.scale0[0], scale[1] * pair.scale0[1]
     xw, yw = (x + 0.5) / sx - 0.5, (y + 0.5) / sy - 0.5
-    col = int(np.clip(round(xw / stride), 0, pair.extent0[1] - 1))
-    row = int(np.clip(round(yw / stride), 0, pair.extent0[0] - 1))
-    query = row * pair.grid[1] + col
+    col = int(np.clip(round(xw / COARSE_STRIDE), 0, pair.extent0[1] - 1))
+    row = int(np.clip(round(yw / COARSE_STRIDE), 0, pair.extent0[0] - 1))
+    return col, row
+
+
+def _maps(pair: PreparedPair, query: int, checkpoint, model_path, max_size: int):
+    """``(maps, source)``: the (title, (L,) values) rows to draw for image0 cell ``query`` and what
+    they come from (the checkpoint's file name or the ONNX model's)."""
     maps: list[tuple[str, np.ndarray]] = []
     if checkpoint is not None:
         from training.checkpoint import load_checkpoint
@@ -151,12 +151,39 @@ def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[flo
         maps.append((f"cross-attention, layer {last_cross_layer(model)}", attention))
         source = Path(checkpoint).name
     else:
-        from nacmosaic.match.loftr import LoftrOnnxMatcher
+        from nacmosaic.match.loftr_onnx import LoftrOnnxMatcher
+        from nacmosaic.match.options import LoftrOptions
 
-        matcher = LoftrOnnxMatcher(model_path, max_size=max_size)
+        matcher = LoftrOnnxMatcher(model_path, LoftrOptions(max_size=max_size))
         conf = matcher.coarse_confidence(pair, query)
         source = matcher.manifest.path.name + " (no checkpoint: confidence only)"
     maps.append(("coarse confidence row", conf))
+    return maps, source
+
+
+def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[float, float],
+            out: str | os.PathLike, checkpoint: str | os.PathLike | None = None, model_path=None,
+            max_size: int = DEFAULT_MAX_SIZE, top: int = 50, overwrite: bool = False) -> dict:
+    """Write the attention figure for ``point`` (x, y full-resolution pixels of ``path0``).
+
+    With ``checkpoint`` (a torch checkpoint): linear-attention weights of the last coarse cross layer
+    and the confidence row; without: the confidence row of the ONNX model (``model_path`` or the
+    bundled one). Returns the query cell, its working-image position and the top locations in
+    ``path1`` (full-resolution pixels). ``max_size`` defaults to ``nacmosaic match``'s, so the figure
+    shows the working image that matching used."""
+    out = check_output_path(out, [path0, path1], overwrite)
+    if top < 1:
+        raise ParameterError("top", f"must be at least 1 (got {top})")
+    a = read_raster(path0, max_size=max_size)
+    b = read_raster(path1, max_size=max_size)
+    x, y = point
+    h0, w0 = a.full_shape
+    if not (-0.5 <= x < w0 - 0.5 and -0.5 <= y < h0 - 0.5):
+        raise ParameterError("point", f"{x:g},{y:g} lies outside {Path(path0).name} ({w0}x{h0} pixels)")
+    stride = COARSE_STRIDE
+    pair = prepare_pair(a.data, b.data, a.mask, b.mask, max_size=max_size, stride=stride)
+    col, row = query_cell(pair, a.scale, point)
+    maps, source = _maps(pair, row * pair.grid[1] + col, checkpoint, model_path, max_size)
     img0 = pair.tensor0[0, 0, : pair.extent0[0] * stride, : pair.extent0[1] * stride]
     img1 = pair.tensor1[0, 0, : pair.extent1[0] * stride, : pair.extent1[1] * stride]
     caption = f"{Path(path0).name} ({x:g}, {y:g}) -> {Path(path1).name}; {source}"

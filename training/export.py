@@ -8,7 +8,8 @@ returning the (L, L) confidence needs gigabytes at 1024 px (sidecar ``"coarse_ou
 "features"``, version 2; version 1 graphs returned ``conf``).
 ``STEM.fine.onnx``: inputs ``feat_f0``, ``feat_f1``, ``b_ids``, ``i_ids``, ``j_ids`` (int64 (M,),
 M dynamic) -> ``expec_f`` (M, 3) = (dx, dy, std) in half-window units.
-``STEM.json``: config, strides, matching threshold and border, sha256 of both graphs, and the
+``STEM.json``: the manifest (written by :func:`nacmosaic.match.manifest.write_model_manifest`):
+config, strides, matching threshold and border, sha256 of both graphs, and the
 ONNX-vs-torch difference measured on the tracing sample (features, and the confidence recomputed
 from the ONNX features in numpy). Coordinates as in :mod:`training.model`:
 point0 = 8 (col0, row0), point1 = 8 (col1, row1) + 4 (dx, dy), pixel-centre convention.
@@ -19,7 +20,6 @@ graphs with the dual softmax and mutual-nearest-neighbour selection done in nump
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import warnings
@@ -31,17 +31,26 @@ import torch
 from torch import nn
 
 from nacbase.atomic import atomic_output, check_output_path
-from nacbase.errors import InputError, ModelError
-from nacmosaic.match.loftr import COARSE_OUTPUT_FEATURES, CoarseFeatures, coarse_confidence_rows
+from nacbase.errors import ModelError, ParameterError
+from nacmosaic.match.dual_softmax import CoarseFeatures, coarse_confidence_rows
+from nacmosaic.match.manifest import ModelManifest, write_model_manifest
 from training.checkpoint import load_checkpoint
 from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW, LoFTRMatcher, coarse_matches, config_summary
 
 log = logging.getLogger(__name__)
 
+#: ONNX opset the graphs are exported with (recorded in the manifest)
 OPSET = 17
-#: sidecar version: 2 = coarse graph returns matching features instead of the confidence matrix
-VERSION = 2
+#: the graphs' input and output names, recorded in the manifest's graph entries
+COARSE_INPUTS = ["image0", "image1"]
 COARSE_OUTPUTS = ["feat_c0", "feat_c1", "feat_f0", "feat_f1"]
+FINE_INPUTS = ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"]
+FINE_OUTPUTS = ["expec_f"]
+#: the smallest tracing sample side, in coarse cells: room for matches away from the border
+MIN_TRACE_CELLS = 4
+#: the manifest's plain-words statement of the coordinate convention
+COORDINATES = ("point0 = coarse_stride*(i % w_c, i // w_c); point1 = coarse_stride*(j % w_c, j // w_c) "
+               "+ (dx, dy)*(fine_window//2)*fine_stride; (x, y) pixels, (0, 0) = centre of top-left pixel")
 
 
 class _Coarse(nn.Module):
@@ -92,7 +101,8 @@ def torch_reference(model: LoFTRMatcher, image0: torch.Tensor, image1: torch.Ten
             "b": b, "i": i, "j": j, "expec": expec}
 
 
-def onnx_parity(ref: dict[str, torch.Tensor], coarse_path: Path, fine_path: Path, temperature: float) -> dict[str, float]:
+def onnx_parity(ref: dict[str, torch.Tensor], coarse_path: Path, fine_path: Path,
+                temperature: float) -> dict[str, float]:
     """Largest |ONNX - torch| per output: coarse features, the confidence recomputed from the ONNX
     features in numpy (as the app does), fine features, and fine offsets (the fine graph fed the
     torch fine features, so each graph is checked on its own). ``ref`` from :func:`torch_reference`."""
@@ -123,12 +133,11 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
                 height: int = 480, width: int = 640, overwrite: bool = False) -> dict[str, Any]:
     """Export to ``<stem>.coarse.onnx``, ``<stem>.fine.onnx`` and ``<stem>.json`` (see the module
     docstring). ``height``/``width`` (pixels, multiples of 8) size the tracing sample; the graphs
-    accept other sizes. Returns the sidecar dict plus the three paths."""
-    from nacmosaic.models import sha256_file
-
-    if height % COARSE_STRIDE or width % COARSE_STRIDE or min(height, width) < 4 * COARSE_STRIDE:
-        raise InputError(f"--height/--width {height}x{width}: must be multiples of {COARSE_STRIDE}, at least "
-                         f"{4 * COARSE_STRIDE}")
+    accept other sizes. Returns the manifest as written (its JSON keys) plus the three paths."""
+    for name, side in (("height", height), ("width", width)):
+        if side % COARSE_STRIDE or side < MIN_TRACE_CELLS * COARSE_STRIDE:
+            raise ParameterError(name, f"{side}: must be a multiple of {COARSE_STRIDE}, at least "
+                                 f"{MIN_TRACE_CELLS * COARSE_STRIDE}")
     paths = output_paths(out_path)
     source: dict[str, Any] = {}
     if isinstance(checkpoint_or_model, LoFTRMatcher):
@@ -147,41 +156,45 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | LoFTRMatcher, out_path:
         ref = torch_reference(model, im0, im1)
         if ref["b"].numel() < 2:
             raise ModelError("export: the tracing sample produced fewer than 2 coarse matches")
-        ff0, ff1, b, i, j = ref["ff0"], ref["ff1"], ref["b"], ref["i"], ref["j"]
-        with atomic_output(paths["coarse"]) as tmp:
-            _export(_Coarse(model), (im0, im1), tmp, ["image0", "image1"], COARSE_OUTPUTS,
-                    {"image0": {2: "height", 3: "width"}, "image1": {2: "height", 3: "width"},
-                     "feat_c0": {1: "cells0"}, "feat_c1": {1: "cells1"}, "feat_f0": {2: "fine_h", 3: "fine_w"},
-                     "feat_f1": {2: "fine_h", 3: "fine_w"}})
-        with atomic_output(paths["fine"]) as tmp:
-            _export(_Fine(model), (ff0, ff1, b, i, j), tmp, ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"],
-                    ["expec_f"], {"feat_f0": {2: "fine_h", 3: "fine_w"}, "feat_f1": {2: "fine_h", 3: "fine_w"},
-                                  "b_ids": {0: "matches"}, "i_ids": {0: "matches"}, "j_ids": {0: "matches"},
-                                  "expec_f": {0: "matches"}})
+        _trace_graphs(model, ref, paths)
     finally:
         # the exporter switches the module's mode: restore it
         model.train(was_training)
     temperature = float(model.config["match"]["temperature"])
     diff = onnx_parity(ref, paths["coarse"], paths["fine"], temperature)
-    summary = config_summary(model)
-    sidecar = {
-        "format": "nacmosaic-loftr-onnx", "version": VERSION, "name": model.config_name,
-        "config_name": model.config_name, "config": summary["config"], "parameters": summary["parameters"],
-        "coarse": {"file": paths["coarse"].name, "sha256": sha256_file(paths["coarse"]),
-                   "inputs": ["image0", "image1"], "outputs": COARSE_OUTPUTS},
-        "coarse_output": COARSE_OUTPUT_FEATURES,
-        # S = feat_c0 @ feat_c1^T / coarse_temperature (1/sqrt(C) is folded into the features)
-        "coarse_temperature": temperature,
-        "fine": {"file": paths["fine"].name, "sha256": sha256_file(paths["fine"]),
-                 "inputs": ["feat_f0", "feat_f1", "b_ids", "i_ids", "j_ids"], "outputs": ["expec_f"]},
-        "coarse_stride": COARSE_STRIDE, "fine_stride": FINE_STRIDE, "fine_window": FINE_WINDOW,
-        "coarse_offset": float(model.coarse_offset), "threshold": float(model.config["match"]["thr"]),
-        "border_rm": int(model.config["match"]["border_rm"]),
-        "coordinates": "point0 = coarse_stride*(i % w_c, i // w_c); point1 = coarse_stride*(j % w_c, j // w_c) "
-                       "+ (dx, dy)*(fine_window//2)*fine_stride; (x, y) pixels, (0, 0) = centre of top-left pixel",
-        "opset": OPSET, "trace_size": [height, width], "parity_max_abs_diff": diff, "source": source,
-    }
-    with atomic_output(paths["sidecar"]) as tmp:
-        tmp.write_text(json.dumps(sidecar, indent=2) + "\n")
+    manifest = _write_manifest(model, paths, temperature, {
+        "opset": OPSET, "trace_size": [height, width], "parity_max_abs_diff": diff, "source": source})
     log.info("exported %s (parity: %s)", paths["sidecar"], diff)
-    return {**sidecar, "coarse": str(paths["coarse"]), "fine": str(paths["fine"]), "sidecar": str(paths["sidecar"])}
+    return {**manifest.meta, "config": manifest.config,
+            **{role: str(paths[role]) for role in ("coarse", "fine", "sidecar")}}
+
+
+def _trace_graphs(model: LoFTRMatcher, ref: dict[str, torch.Tensor], paths: dict[str, Path]) -> None:
+    """Trace the coarse and fine graphs on the sample of :func:`torch_reference` (dynamic image
+    sizes and match counts)."""
+    with atomic_output(paths["coarse"]) as tmp:
+        _export(_Coarse(model), (ref["image0"], ref["image1"]), tmp, COARSE_INPUTS, COARSE_OUTPUTS,
+                {"image0": {2: "height", 3: "width"}, "image1": {2: "height", 3: "width"},
+                 "feat_c0": {1: "cells0"}, "feat_c1": {1: "cells1"}, "feat_f0": {2: "fine_h", 3: "fine_w"},
+                 "feat_f1": {2: "fine_h", 3: "fine_w"}})
+    with atomic_output(paths["fine"]) as tmp:
+        _export(_Fine(model), (ref["ff0"], ref["ff1"], ref["b"], ref["i"], ref["j"]), tmp, FINE_INPUTS,
+                FINE_OUTPUTS, {"feat_f0": {2: "fine_h", 3: "fine_w"}, "feat_f1": {2: "fine_h", 3: "fine_w"},
+                               "b_ids": {0: "matches"}, "i_ids": {0: "matches"}, "j_ids": {0: "matches"},
+                               "expec_f": {0: "matches"}})
+
+
+def _write_manifest(model: LoFTRMatcher, paths: dict[str, Path], temperature: float,
+                    provenance: dict) -> ModelManifest:
+    """The manifest of the two traced graphs (:func:`~nacmosaic.match.manifest.write_model_manifest`),
+    with the model's config and ``provenance`` (opset, trace size, parity, source checkpoint)."""
+    summary = config_summary(model)
+    return write_model_manifest(
+        paths["sidecar"], paths["coarse"], paths["fine"], name=model.config_name, config=summary["config"],
+        coarse_temperature=temperature, coarse_stride=COARSE_STRIDE, fine_stride=FINE_STRIDE,
+        fine_window=FINE_WINDOW, coarse_offset=float(model.coarse_offset),
+        threshold=float(model.config["match"]["thr"]), border_rm=int(model.config["match"]["border_rm"]),
+        graph_io={"coarse": {"inputs": COARSE_INPUTS, "outputs": COARSE_OUTPUTS},
+                  "fine": {"inputs": FINE_INPUTS, "outputs": FINE_OUTPUTS}},
+        meta={"config_name": model.config_name, "parameters": summary["parameters"],
+              "coordinates": COORDINATES, **provenance})

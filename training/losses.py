@@ -3,20 +3,26 @@ on the fine expected offset (the formulation of the LoFTR paper), plus an option
 of the fine heat map against the target's bilinear weights on the window grid.
 
 Why the cross-entropy: the L2 on the expectation alone is satisfied by a flat heat map whose
-centroid happens to land on the target, and the lite model learned exactly that (heat std near
-that of a uniform window); a flat heat shrinks offsets toward the window centre and lets small
-appearance asymmetries (one image noisier, lower sun) pull the centroid by half a pixel or more.
-The bilinear target is the peaked heat whose expectation is the target itself, so the two terms
-agree at their optimum."""
+centroid happens to land on the target, and the lite model learned exactly that; a flat heat
+shrinks offsets toward the window centre and lets small appearance asymmetries (one image noisier,
+lower sun) pull the centroid. The bilinear target is the peaked heat whose expectation is the
+target itself, so the two terms agree at their optimum."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from nacbase.errors import InputError
+from nacbase.errors import InputError, ParameterError
+
+#: fine targets and offsets are in half-window units: the window spans [-WINDOW_EDGE, WINDOW_EDGE],
+#: and a target outside it cannot be learned from the window
+WINDOW_EDGE = 1.0
+#: floor of the predicted std before inverting it (a zero std would weigh a match infinitely)
+STD_FLOOR = 1e-10
 
 
 @dataclass(frozen=True)
@@ -34,6 +40,13 @@ class LossConfig:
     fine_ce_weight: float = 0.0
     max_fine_matches: int = 512
     eps: float = 1e-6
+
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` naming the first unusable field."""
+        if not (self.fine_ce_weight >= 0 and math.isfinite(self.fine_ce_weight)):
+            raise ParameterError("fine_ce_weight", f"must be a non-negative number (got {self.fine_ce_weight})")
+        if self.max_fine_matches < 1:
+            raise ParameterError("max_fine_matches", f"must be at least 1 (got {self.max_fine_matches})")
 
 
 def coarse_focal_loss(conf: Tensor, gt: Tensor, alpha: float = 0.25, gamma: float = 2.0,
@@ -72,11 +85,11 @@ def fine_l2_std_loss(expec: Tensor, target: Tensor) -> Tensor:
     ``expec[:, 2]`` with the gradient stopped (LoFTR). 0 when no match qualifies."""
     if expec.dim() != 2 or expec.shape[1] != 3 or target.shape != (expec.shape[0], 2):
         raise InputError(f"fine loss: expected (M, 3) and (M, 2), got {tuple(expec.shape)} and {tuple(target.shape)}")
-    inside = target.abs().amax(dim=1) < 1.0
+    inside = target.abs().amax(dim=1) < WINDOW_EDGE
     if not inside.any():
         return expec.sum() * 0.0
     e, t = expec[inside], target[inside]
-    inv_std = 1.0 / torch.clamp(e[:, 2], min=1e-10)
+    inv_std = 1.0 / torch.clamp(e[:, 2], min=STD_FLOOR)
     w = (inv_std / inv_std.mean()).detach()
     return (((t - e[:, :2]) ** 2).sum(-1) * w).mean()
 
@@ -107,7 +120,7 @@ def fine_heat_ce_loss(logits: Tensor, target: Tensor) -> Tensor:
     if logits.dim() != 2 or window * window != logits.shape[1] or target.shape != (logits.shape[0], 2):
         raise InputError(f"fine heat loss: expected (M, W*W) and (M, 2), got {tuple(logits.shape)} and "
                          f"{tuple(target.shape)}")
-    inside = target.abs().amax(dim=1) < 1.0
+    inside = target.abs().amax(dim=1) < WINDOW_EDGE
     if not inside.any():
         return logits.sum() * 0.0
     q = bilinear_window_target(target[inside], window)

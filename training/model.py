@@ -27,22 +27,26 @@ recorded in the export sidecar) is 0 for weights trained here and -0.5 for offic
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from kornia.feature.loftr.backbone.resnet_fpn import BasicBlock, ResNetFPN_8_2, conv1x1, conv3x3
+from kornia.feature.loftr.backbone.resnet_fpn import ResNetFPN_8_2
 from kornia.feature.loftr.loftr_module import FinePreprocess, LocalFeatureTransformer
 from torch import Tensor, nn
 
-from nacbase.errors import InputError, ModelError
+from nacbase.errors import InputError, ModelError, ParameterError
+from training.backbone import LiteFPN
+from training.transformer import SinePositionEncoding, use_traceable_attention
 
 COARSE_STRIDE = 8
 FINE_STRIDE = 2
 FINE_WINDOW = 5
 #: pixels per unit of the fine offset: FINE_STRIDE * (FINE_WINDOW // 2)
 FINE_OFFSET_SCALE = FINE_STRIDE * (FINE_WINDOW // 2)
+#: smallest fine-heat variance (half-window units squared) under the square root: sqrt's gradient
+#: is infinite at 0, so the value is clamped and the gradient stops below the floor
+VARIANCE_FLOOR = 1e-10
 
 _SELF_CROSS_4 = ["self", "cross", "self", "cross"]
 
@@ -72,123 +76,6 @@ MODEL_CONFIGS: dict[str, dict] = {
         "match": {"thr": 0.2, "border_rm": 1, "temperature": 0.1},
     },
 }
-
-
-def _upsample2(x: Tensor, like: Tensor) -> Tensor:
-    """Upsample by 2 so that output cell ``k`` reads input position ``k / 2`` exactly (the stride-2
-    grids are nested: cell ``k`` of the finer map sits on the same pixel as ``k / 2`` of the coarser),
-    then crop/pad to the shape of ``like``."""
-    h, w = x.shape[2], x.shape[3]
-    up = F.interpolate(x, size=(2 * h - 1, 2 * w - 1), mode="bilinear", align_corners=True)
-    up = F.pad(up, (0, 1, 0, 1), mode="replicate")
-    return up[..., : like.shape[2], : like.shape[3]]
-
-
-class LiteFPN(nn.Module):
-    """Thin ResNet-FPN with outputs at 1/8 (coarse, ``d_coarse`` channels) and 1/2 (fine,
-    ``fine_dim`` channels). Most pixels are at 1/2 resolution, so that stage is kept very narrow."""
-
-    def __init__(self, dims: list[int], fine_dim: int, d_coarse: int) -> None:
-        super().__init__()
-        c2, c4, c8 = dims
-        self.stem = nn.Sequential(nn.Conv2d(1, c2, 5, stride=2, padding=2, bias=False),
-                                  nn.BatchNorm2d(c2), nn.ReLU(inplace=True))
-        self.layer1 = BasicBlock(c2, c2, stride=1)                                        # 1/2
-        self.layer2 = nn.Sequential(BasicBlock(c2, c4, stride=2), BasicBlock(c4, c4))     # 1/4
-        self.layer3 = nn.Sequential(BasicBlock(c4, c8, stride=2), BasicBlock(c8, c8))     # 1/8
-        self.out8 = conv1x1(c8, d_coarse)
-        self.lat4 = conv1x1(c4, c4)
-        self.top4 = conv1x1(c8, c4)
-        self.smooth4 = nn.Sequential(conv3x3(c4, c4), nn.BatchNorm2d(c4), nn.LeakyReLU(), conv3x3(c4, c4))
-        self.lat2 = conv1x1(c2, fine_dim)
-        self.top2 = conv1x1(c4, fine_dim)
-        # one 3x3 conv at 1/2 resolution: a second one would cost as much as the whole 1/8 stage
-        self.smooth2 = nn.Sequential(nn.BatchNorm2d(fine_dim), nn.LeakyReLU(), conv3x3(fine_dim, fine_dim))
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.constant_(m.weight, 1)
-                nn.init.constant_(m.bias, 0)
-
-    def forward(self, x: Tensor) -> list[Tensor]:
-        """(B, 1, H, W) -> [coarse (B, d_coarse, H/8, W/8), fine (B, fine_dim, H/2, W/2)]."""
-        x1 = self.layer1(self.stem(x))
-        x2 = self.layer2(x1)
-        x3 = self.layer3(x2)
-        c8 = self.out8(x3)
-        f4 = self.smooth4(self.lat4(x2) + _upsample2(self.top4(x3), x2))
-        f2 = self.smooth2(self.lat2(x1) + _upsample2(self.top2(f4), x1))
-        return [c8, f2]
-
-
-class LinearAttention(nn.Module):
-    """Linear attention (elu + 1 feature map) as in LoFTR, written with shape-generic einsums so the
-    traced ONNX graph accepts any sequence length. Same function as kornia's; no parameters.
-
-    queries (N, L, H, D), keys/values (N, S, H, D) -> (N, L, H, D)."""
-
-    def __init__(self, eps: float = 1e-6) -> None:
-        super().__init__()
-        self.eps = eps
-
-    def forward(self, queries: Tensor, keys: Tensor, values: Tensor, q_mask: Tensor | None = None,
-                kv_mask: Tensor | None = None) -> Tensor:
-        q = F.elu(queries) + 1.0
-        k = F.elu(keys) + 1.0
-        if q_mask is not None:
-            q = q * q_mask[:, :, None, None]
-        if kv_mask is not None:
-            k = k * kv_mask[:, :, None, None]
-            values = values * kv_mask[:, :, None, None]
-        s = values.shape[1]
-        kv = torch.einsum("nshd,nshv->nhdv", k, values / s)
-        z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, k.sum(dim=1)) + self.eps)
-        return torch.einsum("nlhd,nhdv->nlhv", q, kv) * z[..., None] * s
-
-
-class SinePositionEncoding(nn.Module):
-    """LoFTR's 2-D sine positional encoding, computed for the feature map's size at run time
-    instead of sliced from a 256 x 256 table, so the ONNX graph carries no table (32 MB at
-    d_model 128) and accepts any size. Same values as kornia's ``PositionEncodingSine``, including
-    its ``temp_bug_fix=False`` frequencies that the official weights use; positions are 1-based.
-
-    (B, C, H, W) -> (B, C, H, W) with the encoding added.
-    """
-
-    def __init__(self, d_model: int, temp_bug_fix: bool = True) -> None:
-        super().__init__()
-        if d_model % 4:
-            raise ModelError(f"model config: coarse.d_model {d_model} must be a multiple of 4")
-        self.d_model = d_model
-        self.temp_bug_fix = temp_bug_fix
-        if temp_bug_fix:
-            self.rate = -math.log(10000.0) / (d_model // 2)
-        else:  # the reference implementation's operator precedence, kept for its weights
-            self.rate = (-math.log(10000.0) / d_model) // 2
-
-    def encoding(self, h: int | Tensor, w: int | Tensor, like: Tensor) -> Tensor:
-        """(1, C, h, w) encoding in the dtype and device of ``like``."""
-        div = torch.exp(torch.arange(0, self.d_model // 2, 2, device=like.device, dtype=torch.float32) * self.rate)
-        x = torch.arange(w, device=like.device, dtype=torch.float32) + 1.0
-        y = torch.arange(h, device=like.device, dtype=torch.float32) + 1.0
-        ax = x[None, :] * div[:, None]                                   # (C/4, w)
-        ay = y[None, :] * div[:, None]                                   # (C/4, h)
-        n = div.shape[0]
-        sx, cx = torch.sin(ax)[:, None, :].expand(n, y.shape[0], x.shape[0]), \
-            torch.cos(ax)[:, None, :].expand(n, y.shape[0], x.shape[0])
-        sy, cy = torch.sin(ay)[:, :, None].expand(n, y.shape[0], x.shape[0]), \
-            torch.cos(ay)[:, :, None].expand(n, y.shape[0], x.shape[0])
-        pe = torch.stack([sx, cx, sy, cy], dim=1).reshape(1, 4 * n, y.shape[0], x.shape[0])
-        return pe.to(like.dtype)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x + self.encoding(x.shape[2], x.shape[3], x)
-
-
-def _use_traceable_attention(transformer: nn.Module) -> None:
-    for layer in transformer.layers:
-        layer.attention = LinearAttention()
 
 
 def _kornia_fine_cfg(config: dict) -> dict:
@@ -252,8 +139,8 @@ class LoFTRMatcher(nn.Module):
         # done here so that it exports to ONNX with index tensors.
         self.fine_preprocess = FinePreprocess(_kornia_fine_cfg(self.config))
         self.loftr_fine = LocalFeatureTransformer(dict(fc))
-        _use_traceable_attention(self.loftr_coarse)
-        _use_traceable_attention(self.loftr_fine)
+        use_traceable_attention(self.loftr_coarse)
+        use_traceable_attention(self.loftr_fine)
 
     # ------------------------------------------------------------------ coarse
     def _check_images(self, image0: Tensor, image1: Tensor) -> None:
@@ -388,8 +275,7 @@ def fine_expectation(logits: Tensor) -> Tensor:
     grid = fine_grid(heat)
     mean = heat @ grid
     var = heat @ (grid ** 2) - mean ** 2
-    # sqrt's gradient is infinite at 0: clamp the value and stop the gradient below the floor
-    std = torch.sqrt(torch.clamp(var, min=1e-10)).sum(-1, keepdim=True)
+    std = torch.sqrt(torch.clamp(var, min=VARIANCE_FLOOR)).sum(-1, keepdim=True)
     return torch.cat([mean, std], dim=-1)
 
 
@@ -418,8 +304,8 @@ def build_model(name_or_config: str | dict) -> LoFTRMatcher:
     """A fresh model from a config name (``full``, ``lite``, ``tiny``) or a config dict."""
     if isinstance(name_or_config, str):
         if name_or_config not in MODEL_CONFIGS:
-            raise ModelError(f"--config {name_or_config!r}: unknown model config (choose from "
-                             f"{', '.join(MODEL_CONFIGS)})")
+            raise ParameterError("name_or_config", f"{name_or_config!r} is not a model config (choose from "
+                                 f"{', '.join(MODEL_CONFIGS)})")
         return LoFTRMatcher(MODEL_CONFIGS[name_or_config], name_or_config)
     if not isinstance(name_or_config, dict):
         raise ModelError(f"model config must be a name or a dict, got {type(name_or_config).__name__}")

@@ -34,7 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from nacbase.errors import ModelError
-from nacmosaic.models import find_manifest, read_manifest
+from nacmosaic.match.manifest import find_model_manifest, read_model_manifest
 from training.export import onnx_parity, torch_reference, tracing_sample
 from training.model import MODEL_CONFIGS, LoFTRMatcher, build_model
 
@@ -46,6 +46,14 @@ BUNDLED = "bundled"
 PARITY_TOLERANCE = 1e-3
 
 _NAMED_PREFIX = "model."
+#: side of the blank image run through the backbone to see which BatchNorm reads which convolution
+#: (any size that survives every stride-2 stage)
+_PROBE_SIDE = 32
+#: calibration images per backbone pass while the BatchNorm statistics are measured (bounds memory)
+_CALIBRATION_BATCH = 2
+#: (height, width) of the sample pair the rebuilt model is checked on against ONNX Runtime: big
+#: enough to give coarse matches for the fine graph, small enough to be quick
+_PARITY_SAMPLE_HW = (96, 128)
 
 
 def is_onnx_init(init: str | os.PathLike | None) -> bool:
@@ -107,7 +115,7 @@ def _batchnorm_after(model: LoFTRMatcher, convs: list[str]) -> dict[str, str]:
     was_training = model.training
     model.eval()
     try:
-        model.backbone(torch.zeros(1, 1, 32, 32))
+        model.backbone(torch.zeros(1, 1, _PROBE_SIDE, _PROBE_SIDE))
     finally:
         model.train(was_training)
         for h in handles:
@@ -193,8 +201,8 @@ def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray
     handles = [m.register_forward_pre_hook(hook) for m in norms]
     model.eval()
     try:
-        for k in range(0, images.shape[0], 2):
-            model.backbone(images[k:k + 2])
+        for k in range(0, images.shape[0], _CALIBRATION_BATCH):
+            model.backbone(images[k:k + _CALIBRATION_BATCH])
     finally:
         for h in handles:
             h.remove()
@@ -225,7 +233,7 @@ def model_from_onnx(init: str | os.PathLike, calibration: Tensor, expect_config:
     ``expect_config``, or the rebuilt model differs from ONNX Runtime by more than
     :data:`PARITY_TOLERANCE`.
     """
-    manifest = read_manifest(find_manifest(None if str(init) == BUNDLED else init))
+    manifest = read_model_manifest(find_model_manifest(None if str(init) == BUNDLED else init))
     manifest.verify()
     if not manifest.config:
         raise ModelError(f"{manifest.path}: manifest holds no model config to rebuild the network from")
@@ -250,7 +258,7 @@ def model_from_onnx(init: str | os.PathLike, calibration: Tensor, expect_config:
             state[key].copy_(torch.from_numpy(np.array(value)))
     _calibrate_batchnorm(model, folded, calibration)
     model.eval()
-    ref = torch_reference(model, *tracing_sample(96, 128))
+    ref = torch_reference(model, *tracing_sample(*_PARITY_SAMPLE_HW))
     if ref["b"].numel() == 0:
         raise ModelError(f"{manifest.path}: the parity sample gave no coarse matches to check the fine graph")
     parity = onnx_parity(ref, manifest.coarse, manifest.fine, float(model.config["match"]["temperature"]))

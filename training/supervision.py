@@ -27,6 +27,11 @@ from training.model import COARSE_STRIDE, FINE_OFFSET_SCALE
 
 Mapping = Callable[[Tensor], Tensor]
 
+#: stands in for a NaN (unmapped) position: far outside any image, so the inside test drops it
+_NOWHERE_PX = -1e6
+#: default share of a cell's 8 x 8 pixels that must be valid for the cell to take part
+MIN_VALID_FRACTION = 0.5
+
 
 def translation_mapping(shift: Tensor) -> Mapping:
     """Mapping for ortho pairs: point (x, y) of image0 is (x + dx, y + dy) in image1; ``shift`` is
@@ -78,7 +83,7 @@ class CoarseTargets:
     grid: tuple[int, int]
 
 
-def cell_valid(valid: Tensor, min_fraction: float = 0.5) -> Tensor:
+def cell_valid(valid: Tensor, min_fraction: float = MIN_VALID_FRACTION) -> Tensor:
     """(B, H, W) bool pixel validity -> (B, L) bool: at least ``min_fraction`` of the 8 x 8 pixels
     around each cell anchor ([8c - 4, 8c + 4) along each axis) are valid."""
     half = COARSE_STRIDE // 2
@@ -89,7 +94,7 @@ def cell_valid(valid: Tensor, min_fraction: float = 0.5) -> Tensor:
 
 
 def coarse_targets(mapping: Mapping, image_hw: tuple[int, int], valid0: Tensor, valid1: Tensor,
-                   min_valid_fraction: float = 0.5) -> CoarseTargets:
+                   min_valid_fraction: float = MIN_VALID_FRACTION) -> CoarseTargets:
     """Coarse ground truth for a batch of pairs of size ``image_hw`` = (H, W) pixels (multiples of 8).
 
     ``valid0``, ``valid1`` (B, H, W) bool: True where a pixel is usable (inside the data and not in
@@ -108,7 +113,7 @@ def coarse_targets(mapping: Mapping, image_hw: tuple[int, int], valid0: Tensor, 
     p1 = mapping(anchors[None].expand(b, -1, -1).contiguous())                         # (B, L, 2)
     cv0, cv1 = cell_valid(valid0, min_valid_fraction), cell_valid(valid1, min_valid_fraction)
     finite = torch.isfinite(p1).all(-1)
-    p1s = torch.nan_to_num(p1, nan=-1e6)
+    p1s = torch.nan_to_num(p1, nan=_NOWHERE_PX)
     inside = (p1s[..., 0] >= -0.5) & (p1s[..., 0] <= w - 0.5) & (p1s[..., 1] >= -0.5) & (p1s[..., 1] <= h - 0.5)
     cj = torch.round(p1s / COARSE_STRIDE).long()
     cj[..., 0].clamp_(0, wc - 1)

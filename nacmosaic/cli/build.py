@@ -7,14 +7,19 @@ from typing import List, Optional
 
 import typer
 
+from nacmosaic.match.options import LoftrOptions
+
+#: build's dense retry recipe, quoted in the --dense-retry help
+_DENSE = LoftrOptions().dense_variant()
+
 
 def build_cmd(
     frames: List[Path] = typer.Argument(..., help="Input frames: GeoTIFF, ISIS3 .cub, PDS3 .IMG/.LBL."),
     output: Path = typer.Option(..., "--output", "-o", help="Output mosaic (Cloud-Optimized GeoTIFF)."),
     crs: Optional[str] = typer.Option(None, help="Mosaic CRS, e.g. IAU_2015:30135 (default: first frame's)."),
     res: Optional[float] = typer.Option(None, help="Mosaic pixel size in metres (default: finest input)."),
-    search_margin: float = typer.Option(100.0, "--search-margin",
-                                        help="Georeferencing uncertainty in metres: footprints are grown by it."),
+    search_margin_m: float = typer.Option(100.0, "--search-margin",
+                                          help="Georeferencing uncertainty in metres: footprints are grown by it."),
     matcher: Optional[str] = typer.Option(None, help="sift, loftr or onnx:PATH (default: loftr if installed, else sift)."),
     model: str = typer.Option("homography", help="translation, similarity, affine or homography."),
     anchor: Optional[str] = typer.Option(None, help="Frame kept fixed (file name or index; default best-connected)."),
@@ -23,7 +28,8 @@ def build_cmd(
                                            help="Fail unless every frame registers into one group."),
     blend: str = typer.Option("multiband", help="multiband, feather or none."),
     tone: str = typer.Option("none", help="none or gain (match brightness across overlaps)."),
-    sun: Optional[Path] = typer.Option(None, "--sun", help="CSV file,azimuth_deg,elevation_deg for frames without labels."),
+    sun_csv: Optional[Path] = typer.Option(None, "--sun",
+                                           help="CSV file,azimuth_deg,elevation_deg for frames without labels."),
     matches_dir: Optional[Path] = typer.Option(None, "--matches-dir", help="Write one match picture per pair here."),
     tile: int = typer.Option(1024, help="Compositing tile size in pixels (memory grows with its square)."),
     working_size: int = typer.Option(1024, "--working-size", help="Longest side (px) an overlap is matched at."),
@@ -31,9 +37,10 @@ def build_cmd(
     refine_passes: int = typer.Option(2, "--refine-passes", help="Rounds of full-resolution matching per "
                                       "pair, each after warping by the last fit (1 = faster, less precise)."),
     dense_retry: bool = typer.Option(True, "--dense-retry/--no-dense-retry", help="Match a pair short of "
-                                     "inliers again with the learned matcher on its coarse grid at 4 half-cell "
-                                     "shifts, two-way, filtered (as match --grid-shifts 4 --two-way-fine "
-                                     "--max-fine-std 0.7)."),
+                                     "inliers again with the learned matcher on its coarse grid at "
+                                     f"{_DENSE.grid_shifts} half-cell shifts, two-way, filtered (as match "
+                                     f"--grid-shifts {_DENSE.grid_shifts} --two-way-fine --max-fine-std "
+                                     f"{_DENSE.max_fine_std:g})."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
 ) -> None:
     """Register frames across sun angles and write a seamless georeferenced mosaic (COG), with
@@ -42,16 +49,13 @@ def build_cmd(
 
     from nacmosaic.build import BuildConfig, build_mosaic
     from nacmosaic.compose import ComposeConfig
-    from nacbase.errors import InputError
-    from nacmosaic.geometry import RegistrationConfig
+    from nacmosaic.register import RegistrationConfig
 
-    if tile < 64:
-        raise InputError(f"--tile {tile}: must be at least 64 pixels")
-    if working_size < 64:
-        raise InputError(f"--working-size {working_size}: must be at least 64 pixels")
+    # BuildConfig.validate checks every option (tile and working_size too); its ParameterError
+    # names the parameter, which the CLI words as the flag: keep the parameter names equal
     config = BuildConfig(
-        crs=crs, res=res, search_margin_m=search_margin, matcher=matcher, anchor=anchor, reference=reference,
-        require_connected=require_connected, tone=tone, sun_csv=sun, matches_dir=matches_dir,
+        crs=crs, res=res, search_margin_m=search_margin_m, matcher=matcher, anchor=anchor, reference=reference,
+        require_connected=require_connected, tone=tone, sun_csv=sun_csv, matches_dir=matches_dir,
         overwrite=overwrite,
         registration=replace(RegistrationConfig(), model=model, working_size=working_size,
                              min_inliers=min_inliers, refine_passes=refine_passes,

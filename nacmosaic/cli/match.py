@@ -10,6 +10,12 @@ from typing import Optional
 import typer
 
 from nacbase.errors import InputError
+from nacmosaic.match.options import (
+    DEFAULT_MAX_FINE_STD,
+    DEFAULT_MAX_SIZE,
+    DENSE_GRID_SHIFTS,
+    DENSE_MAX_FINE_STD,
+)
 
 
 def _parse_point(text: str) -> tuple[float, float]:
@@ -28,22 +34,24 @@ def match_cmd(
     matcher: str = typer.Option("loftr", "--matcher", help="loftr (bundled model), sift, or onnx:PATH."),
     model: Optional[Path] = typer.Option(None, "--model", help="Exported LoFTR model (manifest .json or "
                                          "its .onnx graph) instead of the bundled one."),
-    max_size: int = typer.Option(1024, "--max-size", help="Longest working side in pixels."),
+    max_size: int = typer.Option(DEFAULT_MAX_SIZE, "--max-size", help="Longest working side in pixels."),
     band: Optional[int] = typer.Option(None, "--band", help="Band to match (1-based) for multi-band files."),
     threshold: Optional[float] = typer.Option(None, "--threshold", help="LoFTR coarse confidence threshold."),
     two_way_fine: bool = typer.Option(False, "--two-way-fine", help="LoFTR: refine each match both ways and "
                                       "average the two by inverse variance (lower random error per match, "
                                       "same bias; fine stage runs twice)."),
     max_fine_std: Optional[float] = typer.Option(None, "--max-fine-std", help="LoFTR: drop the matches whose "
-                                                 "fine heat map is flatter than this std (half-window units; "
-                                                 "0.9 raises RA-1 by 2-4 points for 4-7 % fewer matches, "
-                                                 "0.7 suits --grid-shifts 4; 1.41 = flat)."),
+                                                 "fine heat map is flatter than this std (half-window units, "
+                                                 f"1.41 = flat; eval's +sharp uses {DEFAULT_MAX_FINE_STD:g}, "
+                                                 f"{DENSE_MAX_FINE_STD:g} with --grid-shifts "
+                                                 f"{DENSE_GRID_SHIFTS})."),
     grid_shifts: int = typer.Option(1, "--grid-shifts", help="LoFTR: match on the coarse grid at 1, 2 or 4 "
                                     "half-cell shifts and pool the matches (4 = a 4 px grid: about four "
                                     "times the matches and the time; for dark pairs short of matches)."),
     coherent: bool = typer.Option(True, "--coherent/--all-matches", help="Keep only the matches whose "
-                                  "displacement at least 8 of their 16 nearest matches share (default; "
-                                  "times the grid shifts), or every match the matcher returns."),
+                                  "displacement at least half of their nearest matches share (default; the "
+                                  "neighbourhood grows with the grid shifts), or every match the matcher "
+                                  "returns."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Also write a side-by-side match picture (PNG)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
 ) -> None:
@@ -64,7 +72,8 @@ def explain_cmd(
                                               "last cross-attention layer's weights and the confidence row."),
     model: Optional[Path] = typer.Option(None, "--model", help="Without --checkpoint: exported model whose "
                                          "confidence row is shown (default: the bundled model)."),
-    max_size: int = typer.Option(1024, "--max-size", help="Longest working side in pixels (as in match)."),
+    max_size: int = typer.Option(DEFAULT_MAX_SIZE, "--max-size", help="Longest working side in pixels (as in "
+                                 "match)."),
     top: int = typer.Option(50, "--top", help="Number of strongest locations to mark."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing picture."),
 ) -> None:

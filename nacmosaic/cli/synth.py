@@ -1,19 +1,23 @@
 """CLI commands for the synth stage (registered by :mod:`nacmosaic.cli`): ``nacmosaic synth ...``.
 
 Each command parses and validates options and calls one library function; library modules are
-imported inside the commands so ``nacmosaic --help`` stays light.
+imported inside the commands so ``nacmosaic --help`` stays light. A command's Python parameter
+names are the library's (``n_pairs`` for ``--pairs``), so a library :class:`ParameterError` is
+worded with the flag.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import typer
 
-from nacbase.errors import InputError
+from nacbase.errors import InputError, ParameterError
+from nacmosaic.cli.errors import OneLineErrors
 
-synth_app = typer.Typer(no_args_is_help=True, add_completion=False,
+synth_app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
                         help="Synthetic lunar DEMs, renders and pair datasets with ground truth.")
 
 
@@ -31,8 +35,20 @@ def parse_size(text: str, option: str) -> tuple[int, int]:
     return values[0], values[1]
 
 
+@contextmanager
+def _worded_as(flags: dict[str, str]) -> Iterator[None]:
+    """Word a :class:`ParameterError` of a library parameter that an option sets indirectly
+    (``width`` from ``--image-size``) with that option's flag."""
+    try:
+        yield
+    except ParameterError as err:
+        if err.parameter in flags:
+            raise InputError(err.worded_for(flags[err.parameter])) from None
+        raise
+
+
 def _dem_arg(dem: Optional[Path], size: Optional[str], pixel_size: float, preset: str, seed: int):
-    from synth.pairs import DemSpec
+    from synth.dem_source import DemSpec
 
     if dem is not None and size is not None:
         raise InputError("--dem and --size are exclusive: give a DEM file or a size to generate")
@@ -62,11 +78,11 @@ def dem_cmd(
 @synth_app.command("render")
 def render_cmd(
     dem: Path = typer.Argument(..., help="DEM file (GeoTIFF, PDS3 .IMG/.LBL, ISIS3 .cub)."),
-    azimuth: float = typer.Option(..., "--azimuth", help="Sun azimuth, deg clockwise from north (up)."),
-    elevation: float = typer.Option(..., "--elevation", help="Sun elevation above the horizon, 0-90 deg."),
+    azimuth_deg: float = typer.Option(..., "--azimuth", help="Sun azimuth, deg clockwise from north (up)."),
+    elevation_deg: float = typer.Option(..., "--elevation", help="Sun elevation above the horizon, 0-90 deg."),
     out: Path = typer.Option(..., "--out", help="Output 8-bit PNG."),
     photometry: str = typer.Option("lunar_lambert", "--photometry", help="lunar_lambert, lommel_seeliger or lambert."),
-    noise: float = typer.Option(0.0, "--noise", help="Sensor noise standard deviation (see synth.render.quantise)."),
+    noise_std: float = typer.Option(0.0, "--noise", help="Sensor noise standard deviation (see synth.render.quantise)."),
     shadow_mask: Optional[Path] = typer.Option(None, "--shadow-mask", help="Also write the shadow mask PNG (255 = shadow)."),
     seed: int = typer.Option(0, "--seed", help="Noise seed."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
@@ -74,7 +90,7 @@ def render_cmd(
     """Render a DEM under one sun as a PNG a person can look at."""
     from synth.figures import render_png
 
-    render_png(dem, out, azimuth, elevation, photometry=photometry, noise_std=noise,
+    render_png(dem, out, azimuth_deg, elevation_deg, photometry=photometry, noise_std=noise_std,
                shadow_mask=shadow_mask, seed=seed, overwrite=overwrite)
     typer.echo(f"wrote {out}")
 
@@ -96,12 +112,12 @@ def ortho_pairs_cmd(
     preset: str = _DEM_PRESET,
     dem_seed: int = _DEM_SEED,
     seed: int = typer.Option(0, "--seed", help="Pair sampling seed."),
-    pairs: int = typer.Option(1000, "--pairs", help="Number of pairs."),
+    n_pairs: int = typer.Option(1000, "--pairs", help="Number of pairs."),
     window: str = typer.Option("640x480", "--window", help="Window WIDTHxHEIGHT pixels."),
     min_overlap: float = typer.Option(0.3, "--min-overlap", help="Minimum window overlap fraction."),
-    correspondences: int = typer.Option(64, "--correspondences", help="Correspondences stored per pair."),
+    n_correspondences: int = typer.Option(64, "--correspondences", help="Correspondences stored per pair."),
     shadow_opening: int = typer.Option(2, "--shadow-opening", help="Shadow opening radius px (0: drop any shadow)."),
-    noise: float = typer.Option(0.0, "--noise", help="Sensor noise standard deviation."),
+    noise_std: float = typer.Option(0.0, "--noise", help="Sensor noise standard deviation."),
     split: str = typer.Option("train", "--split", help="Set name stored in meta.json: train, seen, unseen."),
     cache_maps: Optional[Path] = typer.Option(None, "--cache-maps", help="Directory to keep rendered maps in."),
 ) -> None:
@@ -110,9 +126,9 @@ def ortho_pairs_cmd(
 
     source = _dem_arg(dem, size, pixel_size, preset, dem_seed)
     config = OrthoPairConfig(window=parse_size(window, "--window"), min_overlap=min_overlap,
-                             n_correspondences=correspondences, shadow_opening=shadow_opening,
-                             noise_std=noise)
-    write_ortho_pairs(out, source, pairs, config, seed=seed, split=split, cache_dir=cache_maps)
+                             n_correspondences=n_correspondences, shadow_opening=shadow_opening,
+                             noise_std=noise_std)
+    write_ortho_pairs(out, source, n_pairs, config, seed=seed, split=split, cache_dir=cache_maps)
     typer.echo(f"wrote {out}")
 
 
@@ -126,17 +142,18 @@ def persp_pairs_cmd(
     preset: str = _DEM_PRESET,
     dem_seed: int = _DEM_SEED,
     seed: int = typer.Option(0, "--seed", help="Camera sampling seed."),
-    cams: int = typer.Option(10, "--cams", help="Number of cam0 positions (24 frames each)."),
+    n_cams: int = typer.Option(10, "--cams", help="Number of cam0 positions (24 frames each)."),
     image_size: str = typer.Option("640x480", "--image-size", help="Camera image WIDTHxHEIGHT pixels."),
-    correspondences: int = typer.Option(64, "--correspondences", help="Correspondences stored per pair."),
+    n_correspondences: int = typer.Option(64, "--correspondences", help="Correspondences stored per pair."),
 ) -> None:
     """Perspective pairs: nadir cam0 vs tilted, shifted cam1 under 24 suns, with depth and pose."""
     from synth.persp_pairs import PerspPairConfig, write_persp_pairs
 
     source = _dem_arg(dem, size, pixel_size, preset, dem_seed)
     w, h = parse_size(image_size, "--image-size")
-    config = PerspPairConfig.for_set(set_name, width=w, height=h, n_correspondences=correspondences)
-    write_persp_pairs(out, source, cams, config, seed=seed)
+    config = PerspPairConfig.for_set(set_name, width=w, height=h, n_correspondences=n_correspondences)
+    with _worded_as({"width": "--image-size", "height": "--image-size"}):
+        write_persp_pairs(out, source, n_cams, config, seed=seed)
     typer.echo(f"wrote {out}")
 
 
@@ -148,7 +165,7 @@ def contact_sheet_cmd(
     pixel_size: float = typer.Option(10.0, "--pixel-size", help="Generated DEM metres per pixel."),
     preset: str = typer.Option("highlands", "--preset", help="Generated DEM preset."),
     seed: int = typer.Option(0, "--seed", help="Generated DEM seed."),
-    elevation: float = typer.Option(2.0, "--elevation", help="Sun elevation, deg."),
+    elevation_deg: float = typer.Option(2.0, "--elevation", help="Sun elevation, deg."),
     tile: int = typer.Option(384, "--tile", help="Tile side in pixels."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
 ) -> None:
@@ -156,7 +173,7 @@ def contact_sheet_cmd(
     from synth.figures import contact_sheet
 
     source = dem if dem is not None else _dem_arg(None, size, pixel_size, preset, seed)
-    contact_sheet(out, source, elevation_deg=elevation, tile=tile, overwrite=overwrite)
+    contact_sheet(out, source, elevation_deg=elevation_deg, tile=tile, overwrite=overwrite)
     typer.echo(f"wrote {out}")
 
 

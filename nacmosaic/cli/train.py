@@ -21,11 +21,15 @@ def _parse_seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
+def _path_text(path: Optional[Path]) -> Optional[str]:
+    return str(path) if path else None
+
+
 def train_synth_cmd(
     out: Path = typer.Option(..., "--out", help="Run directory (checkpoints, log.csv, val.csv)."),
     data: Optional[Path] = typer.Option(None, "--data", help="Train on a synth pair dataset directory."),
     dem: Optional[Path] = typer.Option(None, "--dem", help="Train on renders of this DEM file."),
-    config: str = typer.Option("lite", "--config", help="Model config: lite, full or tiny."),
+    model: str = typer.Option("lite", "--config", help="Model config: lite, full or tiny."),
     steps: int = typer.Option(5000, "--steps", help="Total optimisation steps."),
     batch: int = typer.Option(4, "--batch", help="Pairs per step."),
     lr: float = typer.Option(1e-3, "--lr", help="Peak learning rate (warm-up then cosine)."),
@@ -42,8 +46,8 @@ def train_synth_cmd(
     ckpt_every: int = typer.Option(500, "--ckpt-every", help="Steps between checkpoints."),
     ckpt_minutes: float = typer.Option(4.0, "--ckpt-minutes", help="Also checkpoint after this many minutes."),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop (resumably) after this long."),
-    time_budget: Optional[float] = typer.Option(None, "--time-budget", help="Wall minutes for the whole run: "
-                                                "LR schedule and curriculum end when it is spent."),
+    time_budget_min: Optional[float] = typer.Option(None, "--time-budget", help="Wall minutes for the whole run: "
+                                                    "LR schedule and curriculum end when it is spent."),
     fine_start: int = typer.Option(0, "--fine-start", help="Step from which the fine loss counts."),
     fine_ce_weight: float = typer.Option(0.0, "--fine-ce-weight", help="Weight of the fine heat-map "
                                          "cross-entropy against the target's bilinear weights (0 = off)."),
@@ -58,25 +62,31 @@ def train_synth_cmd(
                                            "ground-truth match."),
     train_seeds: str = typer.Option("1,2,3,4", "--train-seeds", help="Procedural DEM seeds of the pool."),
     val_seed: int = typer.Option(1000, "--val-seed", help="Unseen procedural DEM seed for validation."),
-    dem_size: int = typer.Option(1024, "--dem-size", help="Side of the procedural DEMs in pixels (10 m/px)."),
+    # named after the DataConfig field it sets (a square), so that an error about it names --dem-size
+    dem_shape: int = typer.Option(1024, "--dem-size", help="Side of the procedural DEMs in pixels (10 m/px)."),
     val_pairs: int = typer.Option(12, "--val-pairs", help="Validation pairs (180 deg azimuth difference)."),
     val_crop: int = typer.Option(320, "--val-crop", help="Validation crop side in pixels."),
 ) -> None:
     """Train LoFTR on synthetic hillshade pairs generated on the fly."""
+    from training.data import DataConfig
+    from training.losses import LossConfig
     from training.train import train_synth
+    from training.train_config import TrainConfig
 
-    summary = train_synth(out, model=config, data=str(data) if data else None, dem=str(dem) if dem else None,
-                          steps=steps, batch=batch, lr=lr, init=str(init) if init else None, device=device,
-                          resume=resume, seed=seed, crop=crop, threads=threads, warmup=warmup,
-                          val_every=val_every, ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes,
-                          max_minutes=max_minutes, time_budget_min=time_budget, fine_start=fine_start,
-                          fine_ce_weight=fine_ce_weight, max_fine_matches=max_fine_matches,
-                          curriculum_steps=curriculum_steps, hard_fraction=hard_fraction,
-                          min_lit_fraction=min_lit_fraction,
-                          train_seeds=_parse_seeds(train_seeds), val_seed=val_seed, dem_size=dem_size,
-                          val_pairs=val_pairs, val_crop=val_crop)
+    # each option is the config field of the same name (a library error names it, the CLI its flag)
+    data_config = DataConfig(crop=crop, train_seeds=_parse_seeds(train_seeds), val_seed=val_seed,
+                             dem_shape=(dem_shape, dem_shape))
+    loss = LossConfig(fine_ce_weight=fine_ce_weight, max_fine_matches=max_fine_matches)
+    cfg = TrainConfig(out=str(out), model=model, steps=steps, batch=batch, lr=lr, init=_path_text(init),
+                      device=device, resume=resume, seed=seed, threads=threads, warmup=warmup, val_every=val_every,
+                      ckpt_every=ckpt_every, ckpt_minutes=ckpt_minutes, max_minutes=max_minutes,
+                      time_budget_min=time_budget_min, fine_start=fine_start, curriculum_steps=curriculum_steps,
+                      hard_fraction=hard_fraction, min_lit_fraction=min_lit_fraction, data=_path_text(data),
+                      dem=_path_text(dem), val_pairs=val_pairs, val_crop=val_crop, data_config=data_config, loss=loss)
+    summary = train_synth(cfg)
     state = "interrupted" if summary.get("interrupted") else "stopped"
     typer.echo(f"{state} at step {summary['step']}; checkpoint {summary['checkpoint']}")
+
 
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="Checkpoint (.pt/.ckpt, ours or official LoFTR)."),

@@ -11,7 +11,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from nacbase.errors import InputError
+from nacbase.errors import InputError, ParameterError
 
 
 @dataclass(frozen=True)
@@ -63,15 +63,41 @@ class Matches:
 class Matcher(Protocol):
     """Anything that matches two single-band images.
 
-    ``image0``, ``image1``: 2-D arrays (H, W) of any real dtype; matchers normalise them.
-    ``mask0``, ``mask1``: optional bool (H, W), True where the pixel is valid (not nodata).
+    ``match``: ``image0``, ``image1`` are 2-D arrays (H, W) of any real dtype (matchers normalise
+    them); ``mask0``, ``mask1`` optional bool (H, W), True where the pixel is valid (not nodata).
     Returns :class:`Matches` in the input images' pixel coordinates.
+
+    ``grid_shifts``: how many shifted coarse grids the matcher pools (1 for a matcher without a
+    coarse grid); the coherence filter scales its neighbourhood by it. ``dense_variant()``: the
+    same matcher matching on a denser grid (build's retry of a pair short of inliers), sharing its
+    model, or None when it has none (no coarse grid, or already on shifted grids).
+    :class:`MatcherBase` gives the defaults of a matcher without a coarse grid.
     """
 
     name: str
+    grid_shifts: int
 
     def match(self, image0: np.ndarray, image1: np.ndarray,
               mask0: np.ndarray | None = None, mask1: np.ndarray | None = None) -> Matches: ...
+
+    def dense_variant(self) -> "Matcher | None": ...
+
+
+class MatcherBase:
+    """The :class:`Matcher` defaults of a matcher without a coarse grid: one grid, no dense variant."""
+
+    name = "matcher"
+    grid_shifts = 1
+
+    def dense_variant(self) -> Matcher | None:
+        return None
+
+
+def check_options(matcher: str, options: dict, allowed: tuple[str, ...]) -> None:
+    """Raise :class:`ParameterError` naming the first of ``options`` that ``matcher`` does not take."""
+    for name in options:
+        if name not in allowed:
+            raise ParameterError(name, f"is not an option of the {matcher} matcher (choose from {', '.join(allowed)})")
 
 
 MatcherFactory = Callable[..., Matcher]
@@ -111,7 +137,7 @@ def _load_builtin() -> None:
     # this module stays cheap.
     import importlib
 
-    for mod in ("nacmosaic.match.sift", "nacmosaic.match.loftr"):
+    for mod in ("nacmosaic.match.sift", "nacmosaic.match.loftr_onnx"):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as err:

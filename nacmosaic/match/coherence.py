@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nacbase.errors import InputError
-from nacmosaic.match.base import Matcher, Matches
+from nacbase.errors import ParameterError
+from nacmosaic.match.base import Matcher, MatcherBase, Matches
 
 
 @dataclass(frozen=True)
@@ -40,23 +40,24 @@ class CoherenceConfig:
     tolerance_rel: float = 0.15
 
     def for_density(self, factor: int) -> "CoherenceConfig":
-        """This config for matches ``factor`` times as dense (``grid_shifts`` of
-        :class:`~nacmosaic.match.loftr.LoftrPipeline`): ``factor`` times the neighbours and the
-        support, so the test still spans the same image0 area and asks the same share of it to
-        agree (with the counts unscaled, the 4-phase grid's neighbourhood would shrink to a quarter
-        of the area and its RA-5 fall by 13 points on the seen ortho set)."""
+        """This config for matches ``factor`` times as dense (a matcher's ``grid_shifts``):
+        ``factor`` times the neighbours and the support, so the test still spans the same image0
+        area and asks the same share of it to agree (unscaled, the 4-shift grid's neighbourhood
+        would shrink to a quarter of the area)."""
         factor = int(factor)
         if factor < 1:
-            raise InputError(f"coherence filter: density factor {factor} must be at least 1")
+            raise ParameterError("factor", f"must be at least 1 (got {factor})")
         return CoherenceConfig(self.neighbours * factor, self.min_support * factor, self.tolerance_px,
                                self.tolerance_rel)
 
     def validate(self) -> None:
+        """Raise :class:`ParameterError` naming the first invalid field."""
         if not 1 <= self.min_support <= self.neighbours:
-            raise InputError(f"coherence filter: need 1 <= min_support ({self.min_support}) "
-                             f"<= neighbours ({self.neighbours})")
-        if not (self.tolerance_px >= 0 and self.tolerance_rel >= 0):
-            raise InputError("coherence filter: tolerances must be non-negative")
+            raise ParameterError("min_support", f"must lie in [1, neighbours = {self.neighbours}] "
+                                 f"(got {self.min_support})")
+        for name in ("tolerance_px", "tolerance_rel"):
+            if not getattr(self, name) >= 0:
+                raise ParameterError(name, f"must be non-negative (got {getattr(self, name)})")
 
 
 def _supported(p0: np.ndarray, displacement: np.ndarray, voters: np.ndarray, config: CoherenceConfig) -> np.ndarray:
@@ -103,16 +104,23 @@ def filter_coherent(matches: Matches, config: CoherenceConfig = CoherenceConfig(
     return out
 
 
-class CoherentMatcher:
+class CoherentMatcher(MatcherBase):
     """A matcher followed by :func:`filter_coherent`. ``config`` None: the default settings for the
-    inner matcher's density (its ``grid_shifts``, 1 if it has none; :meth:`CoherenceConfig.for_density`)."""
+    inner matcher's density (its ``grid_shifts``; :meth:`CoherenceConfig.for_density`). Its
+    ``grid_shifts`` are the inner matcher's; it offers no dense variant (wrap the inner one's)."""
 
     def __init__(self, inner: Matcher, config: CoherenceConfig | None = None):
         if config is None:
-            config = CoherenceConfig().for_density(getattr(inner, "grid_shifts", 1))
+            config = CoherenceConfig().for_density(inner.grid_shifts)
         config.validate()
         self.inner, self.config = inner, config
-        self.name = f"{getattr(inner, 'name', 'matcher')}+coherent"
+        self.name = f"{inner.name}+coherent"
+
+    @property
+    def grid_shifts(self) -> int:
+        """The inner matcher's grid shifts (read when asked: eval wraps baselines that pass an
+        explicit ``config`` and declare none)."""
+        return self.inner.grid_shifts
 
     def match(self, image0, image1, mask0=None, mask1=None) -> Matches:
         return filter_coherent(self.inner.match(image0, image1, mask0, mask1), self.config)

@@ -13,20 +13,24 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from nacbase.atomic import atomic_output, check_output_path
-from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
-from nacmosaic.match.base import Matches, get_matcher
-from nacmosaic.match.coherence import CoherentMatcher
+from nacbase.errors import InputError, ParameterError, RasterReadError, UnsupportedFormatError
 from nacbase.rasters import open_raster
+from nacmosaic.match.base import Matcher, Matches, get_matcher
+from nacmosaic.match.coherence import CoherentMatcher
+from nacmosaic.match.options import DEFAULT_MAX_SIZE, LoftrOptions
 
 log = logging.getLogger(__name__)
 
+#: Rec. 601 luma weights of R, G, B: how an RGB picture becomes one band
 _LUMA = (0.299, 0.587, 0.114)
+#: the smallest longest side a file is read at: one coarse cell of LoFTR's stride
+MIN_READ_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -122,46 +126,43 @@ def _is_loftr(matcher: str) -> bool:
     return matcher == "loftr" or matcher.startswith("onnx:")
 
 
+def _file_matcher(matcher: str, model: str | os.PathLike | None, options: LoftrOptions,
+                  coherent: bool) -> Matcher:
+    """The matcher ``match_files`` runs: ``options`` and ``model`` go to a LoFTR matcher only (any
+    setting away from its default names itself in a ParameterError for another matcher)."""
+    if _is_loftr(matcher):
+        m = get_matcher(matcher, model_path=None if model is None else str(model), **asdict(options))
+    else:
+        given = {"model": model, **{k: v for k, v in asdict(options).items() if k != "max_size"}}
+        defaults = {"model": None, **asdict(LoftrOptions())}
+        for name, value in given.items():
+            if value != defaults[name]:
+                raise ParameterError(name, f"applies to LoFTR matchers (loftr, onnx:PATH), not {matcher!r}")
+        m = get_matcher(matcher)
+    # the coherence filter's neighbour counts follow the matcher's grid shifts
+    return CoherentMatcher(m) if coherent else m
+
+
 def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str | os.PathLike,
-                matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = 1024,
+                matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = DEFAULT_MAX_SIZE,
                 band: int | None = None, plot: str | os.PathLike | None = None,
                 overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False,
                 max_fine_std: float | None = None, coherent: bool = True, grid_shifts: int = 1) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
-    ``model`` overrides the LoFTR model path; ``two_way_fine`` refines LoFTR matches both ways
-    and ``max_fine_std`` drops those whose fine std exceeds it (half-window units;
-    :class:`~nacmosaic.match.loftr.LoftrPipeline`); ``grid_shifts`` (1, 2 or 4) matches LoFTR's
-    coarse grid at that many half-cell shifts; ``coherent`` drops the matches their
-    neighbours do not support (:mod:`nacmosaic.match.coherence`, tolerances in working-image
-    pixels). Images larger than ``max_size`` are read decimated."""
+    ``model`` overrides the LoFTR model path; ``threshold``, ``two_way_fine``, ``max_fine_std``
+    and ``grid_shifts`` set the LoFTR matcher's :class:`~nacmosaic.match.options.LoftrOptions`
+    (an error for another matcher); ``coherent`` drops the matches their neighbours do not
+    support (:mod:`nacmosaic.match.coherence`, tolerances in working-image pixels). Images larger
+    than ``max_size`` are read decimated."""
     inputs = [path0, path1]
     out = check_output_path(out_csv, inputs, overwrite)
     plot_out = check_output_path(plot, inputs + [out_csv], overwrite) if plot is not None else None
-    if max_size < 8:
-        raise InputError(f"--max-size {max_size} must be at least 8 pixels")
-    options = {"max_size": max_size}
-    if model is not None:
-        if not _is_loftr(matcher):
-            raise InputError(f"--model applies to --matcher loftr, not {matcher!r}")
-        options["model_path"] = str(model)
-    if threshold is not None:
-        options["threshold"] = threshold
-    if two_way_fine:
-        if not _is_loftr(matcher):
-            raise InputError(f"--two-way-fine applies to --matcher loftr, not {matcher!r}")
-        options["symmetric_fine"] = True
-    if max_fine_std is not None:
-        if not _is_loftr(matcher):
-            raise InputError(f"--max-fine-std applies to --matcher loftr, not {matcher!r}")
-        options["max_fine_std"] = max_fine_std
-    if grid_shifts != 1:
-        if not _is_loftr(matcher):
-            raise InputError(f"--grid-shifts applies to --matcher loftr, not {matcher!r}")
-        options["grid_shifts"] = grid_shifts
-    m = get_matcher(matcher, **options)  # model errors before any reading
-    if coherent:
-        m = CoherentMatcher(m)  # its neighbour counts follow the matcher's grid shifts
+    if max_size < MIN_READ_SIZE:
+        raise ParameterError("max_size", f"must be at least {MIN_READ_SIZE} pixels (got {max_size})")
+    options = LoftrOptions(max_size=max_size, threshold=threshold, two_way_fine=two_way_fine,
+                           max_fine_std=max_fine_std, grid_shifts=grid_shifts)
+    m = _file_matcher(matcher, model, options, coherent)  # model errors before any reading
     a = read_raster(path0, band, max_size)
     b = read_raster(path1, band, max_size)
     try:

@@ -17,6 +17,15 @@ from nacbase.atomic import atomic_output
 from nacbase.errors import OutputError
 from nacmosaic.match.base import Matches, to_uint8
 
+#: height (px) of the colour bar and of the caption line under the pictures
+_BAR_HEIGHT, _CAPTION_HEIGHT = 14, 26
+#: white margin (px) around the colour bar
+_BAR_MARGIN = 4
+#: OpenCV font scale of the caption (Hershey simplex: about 12 px capitals, fits the caption line)
+_CAPTION_SCALE = 0.55
+#: fractional bits of cv2.line's fixed-point coordinates: lines sit to 1/16 px
+_LINE_SHIFT = 4
+
 _CV_MAPS = {"jet": cv2.COLORMAP_JET, "turbo": cv2.COLORMAP_TURBO, "viridis": cv2.COLORMAP_VIRIDIS,
             "inferno": cv2.COLORMAP_INFERNO, "plasma": cv2.COLORMAP_PLASMA}
 
@@ -43,11 +52,10 @@ def render_matches(image0: np.ndarray, image1: np.ndarray, matches: Matches, max
     a, b = to_uint8(image0), to_uint8(image1)
     height = int(np.clip(max(a.shape[0], b.shape[0]), min_height, max_height))
     s0, s1 = height / a.shape[0], height / b.shape[0]
-    a = cv2.resize(a, (max(1, round(a.shape[1] * s0)), height), interpolation=cv2.INTER_AREA if s0 < 1 else cv2.INTER_LINEAR)
-    b = cv2.resize(b, (max(1, round(b.shape[1] * s1)), height), interpolation=cv2.INTER_AREA if s1 < 1 else cv2.INTER_LINEAR)
-    bar_h, text_h = 14, 26
+    a, b = _to_height(a, s0, height), _to_height(b, s1, height)
+    bar_h, text_h = _BAR_HEIGHT, _CAPTION_HEIGHT
     width = a.shape[1] + gap + b.shape[1]
-    canvas = np.full((height + bar_h + text_h + 8, width, 3), 255, np.uint8)
+    canvas = np.full((height + bar_h + text_h + 2 * _BAR_MARGIN, width, 3), 255, np.uint8)
     canvas[:height, : a.shape[1]] = a[..., None]
     canvas[:height, a.shape[1] + gap:] = b[..., None]
 
@@ -60,17 +68,24 @@ def render_matches(image0: np.ndarray, image1: np.ndarray, matches: Matches, max
     p0 = (matches.points0[order] + 0.5) * s0 - 0.5
     p1 = (matches.points1[order] + 0.5) * s1 - 0.5
     p1[:, 0] += a.shape[1] + gap
-    shift = 4
+    unit = 1 << _LINE_SHIFT
     for (x0, y0), (x1, y1), colour in zip(p0, p1, colours):
-        cv2.line(canvas, (int(round(x0 * 16)), int(round(y0 * 16))), (int(round(x1 * 16)), int(round(y1 * 16))),
-                 tuple(int(v) for v in colour), 1, cv2.LINE_AA, shift)
+        cv2.line(canvas, (int(round(x0 * unit)), int(round(y0 * unit))),
+                 (int(round(x1 * unit)), int(round(y1 * unit))), tuple(int(v) for v in colour), 1, cv2.LINE_AA,
+                 _LINE_SHIFT)
 
     bar = confidence_colours(np.linspace(0.0, 1.0, width), cmap)
-    canvas[height + 4: height + 4 + bar_h] = bar[None, :, :]
+    canvas[height + _BAR_MARGIN: height + _BAR_MARGIN + bar_h] = bar[None, :, :]
     caption = title if title is not None else f"{len(matches)} matches (colour = confidence 0 .. 1)"
-    cv2.putText(canvas, caption, (4, height + bar_h + text_h), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1,
-                cv2.LINE_AA)
+    cv2.putText(canvas, caption, (_BAR_MARGIN, height + bar_h + text_h), cv2.FONT_HERSHEY_SIMPLEX,
+                _CAPTION_SCALE, (0, 0, 0), 1, cv2.LINE_AA)
     return canvas
+
+
+def _to_height(image: np.ndarray, scale: float, height: int) -> np.ndarray:
+    """``image`` resized by ``scale`` to ``height`` rows (area averaging when shrinking)."""
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    return cv2.resize(image, (max(1, round(image.shape[1] * scale)), height), interpolation=interp)
 
 
 def write_match_plot(path: str | os.PathLike, image0: np.ndarray, image1: np.ndarray, matches: Matches,

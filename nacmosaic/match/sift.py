@@ -7,10 +7,10 @@ import time
 import cv2
 import numpy as np
 
-from nacmosaic.match.base import Matches, register_matcher, to_uint8
+from nacmosaic.match.base import Matches, MatcherBase, check_options, register_matcher, to_uint8
 
 
-class SiftMatcher:
+class SiftMatcher(MatcherBase):
     """SIFT keypoints (OpenCV) matched by nearest neighbour with a ratio test.
 
     ``max_keypoints``: cap per image (strongest kept). ``ratio``: Lowe's ratio threshold.
@@ -63,6 +63,11 @@ class SiftMatcher:
         return Matches(pts0[i0], pts1[i1], np.clip(conf, 0, 1), info)
 
 
+#: the keyword arguments the ``sift`` factory takes
+SIFT_OPTIONS = ("max_keypoints", "ratio", "mutual")
+
+
 @register_matcher("sift")
 def _make_sift(**options) -> SiftMatcher:
-    return SiftMatcher(**{k: v for k, v in options.items() if k in ("max_keypoints", "ratio", "mutual")})
+    check_options("sift", options, SIFT_OPTIONS)
+    return SiftMatcher(**options)

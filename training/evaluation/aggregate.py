@@ -1,5 +1,7 @@
-"""Per-cell aggregation of per-pair results, the headline rows beyond 90 deg and the operating-point
-sweep table."""
+"""From per-pair results to report rows: per-cell aggregation (:func:`aggregate`), the headline per
+set and matcher with its hard cells (:func:`headline`), the target those cells are held to
+(:func:`meets_target`) and the operating-point sweep table (:func:`sweep_table`). Rows are dicts
+keyed by the CSV column names; angles in degrees, RA and registered shares in percent."""
 
 from __future__ import annotations
 
@@ -8,19 +10,29 @@ from typing import Sequence
 
 import numpy as np
 
+from training.evaluation.config import DEFAULT_THRESHOLDS_PX
 from training.evaluation.metrics import bin_angle
-from training.evaluation.results import PairResult, SweepPoint
+from training.evaluation.results import PairEvaluation, SweepPoint
+
+#: azimuth difference (deg) from which a cell is a hard one, held to the target: from there on a
+#: slope lit in one image faces away from the sun in the other, so its shading inverts
+HARD_AZ_DEG = 90.0
 
 
-def sweep_table(points: Sequence[SweepPoint], az_bin: float, el_bin: float, min_az: float = 90.0) -> list[dict]:
+#: the issue's per-cell target for the hard cells: RA-5 %, matches per pair, RA-1 %
+TARGET_RA5, TARGET_MATCHES, TARGET_RA1 = 80.0, 300.0, 50.0
+
+
+def sweep_table(points: Sequence[SweepPoint], az_bin: float, el_bin: float,
+                min_az: float = HARD_AZ_DEG) -> list[dict]:
     """Operating points: per set, matcher and confidence floor, the :func:`headline` numbers of the
     matches above that floor (pooled RA-1 / RA-5 and matches per pair over all cells; mean and worst
-    values and cells on target beyond ``min_az``)."""
-    groups: dict[float, list[PairResult]] = {}
+    values and cells on target from ``min_az`` deg); cell widths ``az_bin`` / ``el_bin`` in deg."""
+    groups: dict[float, list[PairEvaluation]] = {}
     for p in points:
         groups.setdefault(p.min_confidence, []).append(
-            PairResult(p.set, p.matcher, p.index, p.az_diff, p.el_diff, p.matches, p.correct1, p.correct5,
-                       float("nan"), 0.0, 0))
+            PairEvaluation(p.set, p.matcher, p.index, p.az_diff, p.el_diff, p.matches, p.correct1,
+                           p.correct5, float("nan"), 0.0, 0))
     rows = []
     for floor, results in sorted(groups.items()):
         for item in headline(aggregate(results, az_bin, el_bin), min_az):
@@ -31,13 +43,14 @@ def sweep_table(points: Sequence[SweepPoint], az_bin: float, el_bin: float, min_
     return rows
 
 
-def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float,
-              thresholds_px: tuple[float, float] = (1.0, 5.0)) -> list[dict]:
-    """Per (set, matcher, azimuth cell, elevation cell): pooled RA-1 / RA-5 (%), mean matches and
-    seconds per pair, pair and match counts, and the percent of pairs registered within each of
-    ``thresholds_px`` (``reg1``, ``reg5``)."""
+def aggregate(results: Sequence[PairEvaluation], az_bin: float, el_bin: float,
+              thresholds_px: tuple[float, float] = DEFAULT_THRESHOLDS_PX) -> list[dict]:
+    """Per (set, matcher, azimuth cell, elevation cell) (cell widths ``az_bin`` / ``el_bin`` deg,
+    :func:`~training.evaluation.metrics.bin_angle`): pooled RA-1 / RA-5 (%), mean matches, seconds
+    and lit shared cells per pair, pair and match counts, and the percent of pairs registered within
+    each of ``thresholds_px`` (px; ``reg1``, ``reg5``)."""
     t1, t5 = thresholds_px
-    groups: dict[tuple, list[PairResult]] = {}
+    groups: dict[tuple, list[PairEvaluation]] = {}
     for r in results:
         key = (r.set, r.matcher, bin_angle(r.az_diff, az_bin), bin_angle(r.el_diff, el_bin))
         groups.setdefault(key, []).append(r)
@@ -58,19 +71,17 @@ def aggregate(results: Sequence[PairResult], az_bin: float, el_bin: float,
     return rows
 
 
-def _percent_registered(results: Sequence[PairResult], threshold_px: float) -> float:
+def _percent_registered(results: Sequence[PairEvaluation], threshold_px: float) -> float:
+    """Percent of ``results`` whose registration error is under ``threshold_px``."""
     # NaN (not measured: perspective pairs) stays NaN; inf (build would not place it) counts as not registered
     errors = np.array([r.registration_error for r in results], np.float64)
     errors = errors[~np.isnan(errors)]
     return 100.0 * float(np.mean(errors < threshold_px)) if len(errors) else float("nan")
 
 
-#: the issue's per-cell target for azimuth differences >= 90 deg: RA-5 %, matches per pair, RA-1 %
-TARGET_RA5, TARGET_MATCHES, TARGET_RA1 = 80.0, 300.0, 50.0
-
-
 def meets_target(cell: dict) -> bool:
-    """Whether one cell reaches RA-5 >= 80 %, >= 300 matches per pair and RA-1 >= 50 %."""
+    """Whether one cell reaches all three of :data:`TARGET_RA5`, :data:`TARGET_MATCHES` and
+    :data:`TARGET_RA1` (each inclusive)."""
     return (cell["ra5"] >= TARGET_RA5 and cell["matches_per_pair"] >= TARGET_MATCHES
             and cell["ra1"] >= TARGET_RA1)
 
@@ -82,11 +93,11 @@ def _pair_weighted(rows: Sequence[dict], key: str) -> float:
     return sum(r[key] * r["pairs"] for r in have) / pairs if pairs else float("nan")
 
 
-def headline(rows: Sequence[dict], min_az: float = 90.0) -> list[dict]:
-    """Per set and matcher: pooled RA-1 / RA-5, mean matches and the percent of pairs registered
-    (``reg1``, ``reg5``) over all cells, and the worst and mean (unweighted over cells) values of
-    the cells with azimuth difference >= ``min_az``, and how many of those cells meet the target
-    (:func:`meets_target`)."""
+def headline(rows: Sequence[dict], min_az: float = HARD_AZ_DEG) -> list[dict]:
+    """Per set and matcher: pooled RA-1 / RA-5, mean matches and seconds per pair and the percent
+    of pairs registered (``reg1``, ``reg5``, weighted by pairs) over all cells, and the worst and
+    mean (unweighted over cells) values of the hard cells, azimuth difference >= ``min_az`` deg
+    (the ``*_az90`` keys), with how many of them meet the target (:func:`meets_target`)."""
     out = []
     keys = sorted({(r["set"], r["matcher"]) for r in rows})
     for set_name, matcher in keys:

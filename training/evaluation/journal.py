@@ -1,5 +1,5 @@
-"""The report folder's per-pair journal (``results.jsonl``): appended as pairs finish, read back by
-``--resume``."""
+"""The report folder's per-pair journal (``results.jsonl``, :class:`ResultsJournal`): appended as
+pairs finish, read back when an eval resumes."""
 
 from __future__ import annotations
 
@@ -11,16 +11,16 @@ from typing import Sequence
 
 from training.evaluation.config import EvalConfig
 from training.evaluation.metrics import registration_method
-from training.evaluation.results import PairResult, SweepPoint
+from training.evaluation.results import PairEvaluation, SweepPoint
 
 
 class ResultsJournal:
     """``results.jsonl`` of a report folder: one JSON line per matched pair, appended and flushed as
-    each pair finishes (append-only: a later line for the same pair wins; ``--overwrite`` starts
-    it afresh), so that an interrupted eval can be resumed. A line holds the dataset
-    folder (resolved path), set name, matcher label, :func:`matcher_fingerprint`, the per-pair
-    settings, the :class:`PairResult` and its sweep points as ``[floor, matches, correct1,
-    correct5]`` rows."""
+    each pair finishes (append-only: a later line for the same pair wins; an overwriting eval
+    starts it afresh), so that an interrupted eval can be resumed. A line holds the dataset
+    folder (resolved path), set name, matcher label,
+    :func:`~training.evaluation.specs.matcher_fingerprint`, the per-pair settings, the
+    :class:`PairEvaluation` and its sweep points as ``[floor, matches, correct1, correct5]`` rows."""
 
     def __init__(self, path: Path, config: EvalConfig):
         self.path = path
@@ -30,7 +30,7 @@ class ResultsJournal:
         self._earlier_records: list[dict] | None = None
 
     def earlier(self, data: Path, set_name: str, label: str,
-                fingerprint: str, kind: str) -> dict[int, tuple[PairResult, list[SweepPoint]]]:
+                fingerprint: str, kind: str) -> dict[int, tuple[PairEvaluation, list[SweepPoint]]]:
         """Results of an earlier run for this dataset (of ``kind``), matcher and settings, by pair
         index. Lines that do not parse (a run killed mid-write) or do not fit are ignored; the last
         line of a pair wins."""
@@ -48,7 +48,7 @@ class ResultsJournal:
                 if (rec["data"], rec["set"], rec["matcher"], rec["fingerprint"], rec["settings"]) != (
                         str(data.resolve()), set_name, label, fingerprint, self.settings_for(kind)):
                     continue
-                pair = PairResult(**rec["pair"])
+                pair = PairEvaluation(**rec["pair"])
                 points = [SweepPoint(set_name, label, pair.index, pair.az_diff, pair.el_diff, float(f), int(k),
                                      int(c1), int(c5)) for f, k, c1, c5 in rec["sweep"]]
             except (ValueError, KeyError, TypeError):
@@ -58,12 +58,13 @@ class ResultsJournal:
 
     def settings_for(self, kind: str) -> dict:
         """The per-pair settings a ``kind`` dataset's lines carry: ortho lines also name how
-        :func:`registration_error` places a frame (perspective pairs are not registered)."""
+        :func:`~training.evaluation.metrics.registration_error` places a frame (perspective pairs
+        are not registered)."""
         if kind != "ortho":
             return self.settings
         return {**self.settings, "registration": registration_method()}
 
-    def record(self, data: Path, fingerprint: str, pair: PairResult, points: Sequence[SweepPoint],
+    def record(self, data: Path, fingerprint: str, pair: PairEvaluation, points: Sequence[SweepPoint],
                kind: str) -> None:
         """Append one pair's results."""
         if not self._line_ended:
@@ -80,7 +81,7 @@ class ResultsJournal:
             fh.write(self._line(data, pair.set, pair.matcher, fingerprint, pair, points, kind))
             fh.flush()
 
-    def _line(self, data: Path, set_name: str, label: str, fingerprint: str, pair: PairResult,
+    def _line(self, data: Path, set_name: str, label: str, fingerprint: str, pair: PairEvaluation,
               points: Sequence[SweepPoint], kind: str) -> str:
         rec = {"data": str(data.resolve()), "set": set_name, "matcher": label, "fingerprint": fingerprint,
                "settings": self.settings_for(kind), "pair": asdict(pair),

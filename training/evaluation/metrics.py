@@ -1,18 +1,32 @@
-"""Per-pair metrics against ground truth: reprojection errors (px), registration error as ``build``
-would place the pair, shared lit ground, and angle binning (degrees)."""
+"""Per-pair metrics against a pair's ground truth (``PairSample.map_points``): reprojection errors
+(px), the registration error of build's placement (px), the lit ground a pair shares (cells), and
+the binning of sun-angle differences (deg). Points are (x, y) pixels, (0, 0) the centre of the
+top-left pixel."""
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
 
+from nacmosaic.adjust import adjust
 from nacmosaic.match.base import Matches
+from nacmosaic.register import RegistrationConfig, place_pair
+from nacmosaic.transforms import apply
 from training.evaluation.config import LIT_CELL_PX
+
+#: image0 points per side of the grid on which :func:`registration_error` compares the placement
+#: with the truth: corners, edges and interior alike, so a tilt shows as well as a shift
+REGISTRATION_GRID = 9
+
+#: fewest grid points with ground truth that :func:`registration_error` scores: a plane transform
+#: has eight degrees of freedom, which fewer than four points do not pin down
+MIN_GRID_POINTS = 4
 
 
 def reprojection_errors(sample, matches: Matches) -> np.ndarray:
-    """Pixel error of each match against ground truth; ``inf`` where the image0 point has none."""
+    """(N,) pixel error of each match against ground truth; ``inf`` where the image0 point has none."""
     if len(matches) == 0:
         return np.zeros(0)
     xy1, valid = sample.map_points(matches.points0)
@@ -21,18 +35,9 @@ def reprojection_errors(sample, matches: Matches) -> np.ndarray:
     return err
 
 
-#: image0 points per side of the grid on which :func:`registration_error` compares the placement with the truth
-REGISTRATION_GRID = 9
-
-
 def registration_method() -> str:
     """How :func:`registration_error` places a frame, for the results journal: build's pair
     settings and its adjustment's regularisation, so results of another placement are not reused."""
-    import inspect
-
-    from nacmosaic.adjust import adjust
-    from nacmosaic.geometry import RegistrationConfig
-
     c = RegistrationConfig()
     reg = inspect.signature(adjust).parameters["regularization"].default
     return (f"build placement: {c.model} at {c.threshold} px, at least {c.min_inliers} inliers, "
@@ -40,45 +45,28 @@ def registration_method() -> str:
 
 
 def registration_error(sample, matches: Matches) -> float:
-    """RMS distance (px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side, pixel
-    centres from 0 to W - 1 and H - 1, those with ground truth) between their ground-truth image
-    in image1 and where ``nacmosaic build`` would place image1 from these matches alone, with its
-    default :class:`RegistrationConfig`: a MAGSAC++ homography (1 px inlier threshold), the pair
-    rejected as build rejects one (fewer than ``min_inliers`` inliers), at most ``max_points``
-    inliers spread over their extent, then the global adjustment with image0 fixed
-    (:func:`nacmosaic.adjust.adjust`, which pulls rotation, scale and perspective towards identity
-    because map-projected frames are off mainly by shifts; so matches bunched in a small lit patch
-    do not tilt the whole frame, as a free homography fitted to them does). Measured in image0
-    pixels. ``inf`` when the pair would be rejected or fewer than 4 grid points have ground truth;
-    NaN for a perspective pair, whose relief no plane transform describes (which plane the fit
-    picks there says nothing about the matcher)."""
-    from nacmosaic.adjust import Constraint, adjust
-    from nacmosaic.geometry import RegistrationConfig, apply, estimate, spread_points
-
+    """RMS distance (image0 px) over a grid of image0 points (:data:`REGISTRATION_GRID` per side,
+    pixel centres from 0 to W - 1 and H - 1, those with ground truth) between their ground-truth
+    image in image1 and where ``nacmosaic build`` would place image1 from these matches alone
+    (:func:`nacmosaic.register.place_pair` with build's default settings, image0 fixed: its robust
+    fit, its acceptance rule and its global adjustment, which pulls rotation, scale and perspective
+    towards identity, so matches bunched in a small lit patch do not tilt the whole frame as a free
+    homography fitted to them does). ``inf`` when build would reject the pair or fewer than
+    :data:`MIN_GRID_POINTS` grid points have ground truth; NaN for a perspective pair, whose relief
+    no plane transform describes (which plane the fit picks there says nothing about the matcher)."""
     if sample.kind != "ortho":
         return float("nan")
-    config = RegistrationConfig()
-    if len(matches) < 4:
-        return float("inf")
-    p0 = np.asarray(matches.points0, np.float64)
-    p1 = np.asarray(matches.points1, np.float64)
-    h_pair, inliers = estimate(p0, p1, config.model, threshold=config.threshold)
-    if h_pair is None or inliers.sum() < config.min_inliers:
-        return float("inf")
-    p0, p1 = p0[inliers], p1[inliers]
-    keep = spread_points(p0, config.max_points)
     rows, cols = np.asarray(sample.image0).shape[:2]
-    # as build normalises a frame: about its centre, by half its longer side
-    centre = np.array([[(cols - 1) / 2, (rows - 1) / 2]] * 2)
-    scale = np.full(2, max(cols, rows) / 2)
-    placed = adjust(2, [Constraint(0, 1, p0[keep], p1[keep])], config.model, {0: np.eye(3)}, centre, scale)
-    h1 = placed.transforms[1]  # image1 pixel -> where image0 sees that ground
+    frame = (0, 0, cols, rows)  # pixel-edge box of either image
+    h1 = place_pair(matches.points0, matches.points1, frame, frame)  # image1 pixel -> where image0 sees it
+    if h1 is None:
+        return float("inf")
     xs, ys = np.meshgrid(np.linspace(0, cols - 1, REGISTRATION_GRID), np.linspace(0, rows - 1, REGISTRATION_GRID))
     grid = np.stack([xs.ravel(), ys.ravel()], axis=1)
     xy1, valid = sample.map_points(grid)
     xy1 = np.asarray(xy1, np.float64)
     valid = np.asarray(valid, bool) & np.all(np.isfinite(xy1), axis=1)
-    if valid.sum() < 4:
+    if valid.sum() < MIN_GRID_POINTS:
         return float("inf")
     d = apply(h1, xy1[valid]) - grid[valid]
     rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
@@ -105,5 +93,5 @@ def lit_shared_cells(sample, cell: int = LIT_CELL_PX) -> int:
 
 
 def bin_angle(value: float, width: float) -> float:
-    """Cell centre (a multiple of ``width``) of an angle difference in degrees."""
+    """Cell centre (a multiple of ``width``, deg) of an angle difference in degrees."""
     return float(math.floor(value / width + 0.5) * width)

@@ -1,4 +1,5 @@
-"""The report's CSV and markdown tables."""
+"""The report's tables: CSV files of report rows (:func:`write_csv`) and the markdown of
+``summary.md`` (:func:`summary_markdown`, :func:`sweep_markdown`)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from nacbase.atomic import atomic_output
 
 
 def write_csv(path: Path, rows: Sequence[dict]) -> None:
+    """Write ``rows`` (dicts with the same keys, the first row's order) to ``path`` atomically,
+    floats with 4 decimals; no rows give an empty file."""
     import csv
 
     with atomic_output(path, suffix=".csv") as tmp:
@@ -24,7 +27,9 @@ def write_csv(path: Path, rows: Sequence[dict]) -> None:
 
 
 def _hard_columns(row: dict) -> list[str]:
-    """The five beyond-90-deg cells of a :func:`headline` / :func:`sweep_table` row, or dashes."""
+    """The five hard-cell columns (``*_az90`` keys) of a
+    :func:`~training.evaluation.aggregate.headline` / :func:`~training.evaluation.aggregate.sweep_table`
+    row, or dashes when the set has no hard cell."""
     if "min_ra5_az90" not in row:
         return ["-"] * 5
     return ([f"{row[k]:.1f}" for k in ("mean_ra1_az90", "mean_ra5_az90", "min_ra5_az90")]
@@ -32,6 +37,7 @@ def _hard_columns(row: dict) -> list[str]:
 
 
 def sweep_markdown(sweep: Sequence[dict]) -> str:
+    """Markdown table of the :func:`~training.evaluation.aggregate.sweep_table` rows."""
     lines = ["| set | matcher | confidence > | RA-1 % | RA-5 % | matches/pair | az >= 90: mean RA-1 % | "
              "mean RA-5 % | min RA-5 % | min matches/pair | cells on target |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -42,10 +48,13 @@ def sweep_markdown(sweep: Sequence[dict]) -> str:
 
 
 def _percent_text(value: float) -> str:
+    """A percentage with one decimal, ``-`` when not measured (NaN)."""
     return "-" if math.isnan(value) else f"{value:.1f}"
 
 
 def summary_markdown(head: Sequence[dict], notes: Sequence[str]) -> str:
+    """Markdown table of the :func:`~training.evaluation.aggregate.headline` rows, then ``notes`` as a
+    list (skipped matchers)."""
     lines = ["| set | matcher | pairs | RA-1 % | RA-5 % | matches/pair | s/pair | registered < 1 px % | "
              "az >= 90: mean RA-1 % | mean RA-5 % | min RA-5 % | min matches/pair | cells on target | "
              "mean registered < 1 px % |",

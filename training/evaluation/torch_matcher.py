@@ -8,40 +8,37 @@ from pathlib import Path
 
 import torch
 
-from nacmosaic.match.loftr import (
-    CoarseFeatures,
-    LoftrPipeline,
-)
+from nacmosaic.match.dual_softmax import CoarseFeatures
+from nacmosaic.match.loftr import LoftrPipeline
+from nacmosaic.match.options import LoftrOptions
 
 
 class TorchLoftrMatcher(LoftrPipeline):
     """A torch :class:`training.model.LoFTRMatcher` (e.g. from ``ckpt:PATH``) behind the same glue
-    as the ONNX matcher: identical resizing, padding, coarse selection and coordinates."""
+    as the ONNX matcher: identical resizing, padding, coarse selection and coordinates.
+    ``options``: the matching settings (a None threshold or border: the model config's)."""
 
-    def __init__(self, model, max_size: int = 1024, threshold: float | None = None,
-                 border_rm: int | None = None, device: str = "cpu", name: str = "torch",
-                 symmetric_fine: bool = False, max_fine_std: float | None = None) -> None:
+    def __init__(self, model, options: LoftrOptions = LoftrOptions(), device: str = "cpu",
+                 name: str = "torch") -> None:
         from training.model import COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW
 
         match_cfg = model.config["match"]
         self.coarse_stride, self.fine_stride, self.fine_window = COARSE_STRIDE, FINE_STRIDE, FINE_WINDOW
         # official LoFTR weights put pixel centres at +0.5 (offset -0.5); ours at 0
         self.coarse_offset = float(getattr(model, "coarse_offset", 0.0))
-        super().__init__(max_size, match_cfg["thr"] if threshold is None else threshold,
-                         match_cfg["border_rm"] if border_rm is None else border_rm, symmetric_fine,
-                         max_fine_std)
+        super().__init__(options, match_cfg["thr"], match_cfg["border_rm"])
         self.device = torch.device(device)
         self.model = model.eval().to(self.device)
         self.name = name
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, **options) -> "TorchLoftrMatcher":
-        try:
-            from training.checkpoint import load_checkpoint
-        except ImportError:  # older layout kept load_checkpoint in model.py
-            from training.model import load_checkpoint  # type: ignore[attr-defined]
+    def from_checkpoint(cls, path: str | os.PathLike, options: LoftrOptions = LoftrOptions(),
+                        device: str = "cpu") -> "TorchLoftrMatcher":
+        """The matcher of a torch checkpoint file, named ``ckpt:STEM``."""
+        from training.checkpoint import load_checkpoint
+
         model, _ = load_checkpoint(path)
-        return cls(model, name=f"ckpt:{Path(path).stem}", **options)
+        return cls(model, options, device, name=f"ckpt:{Path(path).stem}")
 
     @torch.inference_mode()
     def _run_coarse(self, t0, t1):
