@@ -505,7 +505,6 @@ def test_samples_pair_180_deg_apart_registers_with_the_learned_matcher():
     assert np.allclose(np.median(r.points_j - r.points_i, axis=0), expected, atol=0.5)
 
 
-@pytest.mark.slow
 def test_a_pair_short_of_inliers_is_registered_again_on_a_denser_grid():
     """C-D (suns 108 deg apart) is the samples' weakest pair. Asked for one inlier more than the
     8 px grid gives, it is matched again with the dense variant (coarse grid at 4 half-cell
