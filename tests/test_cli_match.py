@@ -182,7 +182,7 @@ def test_nodata_becomes_mask(tmp_path):
 
 def test_eval_cli_reports_sift(tmp_path):
     pytest.importorskip("torch")
-    from test_eval import write_tiny_dataset
+    from evalkit import write_tiny_dataset
 
     data = write_tiny_dataset(tmp_path / "seen")
     result, _ = run("eval", "--data", data, "--matcher", "sift", "-o", tmp_path / "rep")

@@ -4,94 +4,20 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("torch")
 
+from evalkit import FixedErrorMatcher, H, W  # noqa: E402
 from nacbase.errors import InputError, OutputError, ParameterError  # noqa: E402
 from nacmosaic.match.base import Matches, register_matcher  # noqa: E402
-from synth.array_files import write_png  # noqa: E402
-from synth.dataset_manifest import MANIFEST, append_manifest, make_meta, write_meta  # noqa: E402
 from training.evaluation.aggregate import aggregate  # noqa: E402
 from training.evaluation.config import EvalConfig  # noqa: E402
 from training.evaluation.metrics import bin_angle, lit_shared_cells  # noqa: E402
 from training.evaluation.run import evaluate  # noqa: E402
 from training.evaluation.specs import make_matcher  # noqa: E402
-
-H, W = 64, 80
-
-# Per pair: sun angles, ground-truth offset, and the errors (dx, dy) a fixture matcher adds to the
-# ground truth of its points; "outside" points of image0 have no ground truth (they leave image1).
-PAIRS = [
-    # azimuth diff 180, elevation diff 0: 4 errors of 0.5 px, 4 of 3 px, 2 of 10 px
-    dict(sun0=(0, 2), sun1=(180, 2), offset=(5, -3), errors=[(0.5, 0)] * 4 + [(3, 0)] * 4 + [(6, 8)] * 2, outside=0),
-    # azimuth diff 90: 10 errors of 0.2 px and 2 points without ground truth
-    dict(sun0=(30, 3), sun1=(120, 3), offset=(-4, 2), errors=[(0.2, 0)] * 10, outside=2),
-    # azimuth diff 180 (wrapped: 350 vs 170), elevation diff 0.4 -> same 1-deg cell as pair 0
-    dict(sun0=(350, 1.6), sun1=(170, 2.0), offset=(2, 2), errors=[(0, 3)] * 5, outside=0),
-]
-
-
-def write_tiny_dataset(root: Path) -> Path:
-    """An ortho pair dataset in the synth layout: uint8 PNGs, shadow masks, manifest with offsets."""
-    rng = np.random.default_rng(1)
-    meta = make_meta("ortho", {"window": [W, H]}, 0, {"test": True})
-    root.mkdir(parents=True)
-    write_meta(root, meta, {})
-    entries = []
-    for k, p in enumerate(PAIRS):
-        files = {f"image{s}": f"images/{k:06d}_{s}.png" for s in (0, 1)}
-        files.update({f"shadow{s}": f"masks/{k:06d}_{s}.png" for s in (0, 1)})
-        for s in (0, 1):
-            write_png(root / files[f"image{s}"], rng.integers(0, 255, (H, W), dtype=np.uint8))
-            write_png(root / files[f"shadow{s}"], np.zeros((H, W), bool))
-        entries.append({"index": k, **files, "offset": list(p["offset"]),
-                        "sun0": {"azimuth_deg": p["sun0"][0], "elevation_deg": p["sun0"][1]},
-                        "sun1": {"azimuth_deg": p["sun1"][0], "elevation_deg": p["sun1"][1]},
-                        "correspondences": []})
-    append_manifest(root / MANIFEST, entries)
-    return root
-
-
-def fixture_confidence(pair: dict) -> np.ndarray:
-    """Confidence the fixture gives each match: 0.9 under 1 px, 0.6 under 5 px, 0.35 beyond, and 0.6
-    for the points without ground truth (listed last)."""
-    size = np.linalg.norm(np.asarray(pair["errors"], float), axis=1)
-    conf = np.where(size < 1, 0.9, np.where(size < 5, 0.6, 0.35))
-    return np.concatenate([conf, np.full(pair["outside"], 0.6)])
-
-
-class FixedErrorMatcher:
-    """Test fixture: returns ground truth plus the listed errors for the pair it recognises."""
-
-    name = "fixed-error"
-
-    def __init__(self, root: Path, **_):
-        from synth.dataset import load_dataset
-
-        ds = load_dataset(root)
-        self.by_image = {ds[k].image0.tobytes(): k for k in range(len(ds))}
-
-    def match(self, image0, image1, mask0=None, mask1=None) -> Matches:
-        p = PAIRS[self.by_image[np.asarray(image0).tobytes()]]
-        n = len(p["errors"])
-        pts0 = np.stack([np.linspace(20, 50, n), np.full(n, 30.0)], axis=1)
-        pts1 = pts0 + np.asarray(p["offset"], float) + np.asarray(p["errors"], float)
-        if p["outside"]:
-            # image0 points whose image lies beyond image1's right edge: no ground truth
-            out0 = np.stack([np.full(p["outside"], W - 1.0 - p["offset"][0] + 3.0), np.full(p["outside"], 10.0)], 1)
-            pts0, pts1 = np.vstack([pts0, out0]), np.vstack([pts1, out0 + [p["offset"][0], p["offset"][1]]])
-        return Matches(pts0, pts1, fixture_confidence(p))
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory) -> Path:
-    root = write_tiny_dataset(tmp_path_factory.mktemp("data") / "unseen")
-    register_matcher("fixed-error")(lambda **opts: FixedErrorMatcher(root, **opts))
-    return root
 
 
 def _ortho_sample(shadow0, shadow1, offset):
@@ -281,73 +207,6 @@ def test_optional_lightglue_is_skipped_or_real(monkeypatch):
         baselines.DiskLightGlueMatcher()
 
 
-def test_two_way_spec_refines_the_same_coarse_matches_both_ways(tiny_dataset, tmp_path):
-    from dataclasses import replace
-
-    import torch
-
-    from training.checkpoint import save_checkpoint
-    from training.model import build_model
-
-    torch.manual_seed(0)
-    ckpt = tmp_path / "tiny.pt"
-    save_checkpoint(ckpt, build_model("tiny").eval())
-    cfg = EvalConfig(sweep=())
-    one, _ = make_matcher(f"ckpt:{ckpt}", cfg)
-    two, note = make_matcher(f"ckpt:{ckpt}+2way", cfg)
-    assert not one.options.two_way_fine and two.options.two_way_fine and "two-way" in note
-    report = evaluate([tiny_dataset], [f"ckpt:{ckpt}", f"ckpt:{ckpt}+2way"], tmp_path / "r", cfg)
-    assert {p.matcher for p in report["pairs"]} == {"ckpt:tiny", "ckpt:tiny+2way"}
-    from synth.dataset import load_dataset
-
-    sample = load_dataset(tiny_dataset)[0]
-    # random weights: keep every mutual nearest neighbour
-    one, two = (m.with_options(replace(m.options, threshold=0.0)) for m in (one, two))
-    a, b = one.match(sample.image0, sample.image1), two.match(sample.image0, sample.image1)
-    # same coarse matches (image0 points), different image1 points
-    assert len(a) > 3 and np.array_equal(a.points0, b.points0) and not np.allclose(a.points1, b.points1)
-    with pytest.raises(InputError, match="applies to LoFTR"):
-        make_matcher("sift+2way", cfg)
-
-
-def test_sharp_spec_drops_the_matches_with_a_flat_fine_heat_map(tiny_dataset, tmp_path):
-    from dataclasses import replace
-
-    import torch
-
-    from nacmosaic.match.loftr_prepare import prepare_pair
-    from nacmosaic.match.options import DEFAULT_MAX_FINE_STD
-    from training.checkpoint import save_checkpoint
-    from training.evaluation.specs import matcher_fingerprint
-    from training.model import build_model
-    from synth.dataset import load_dataset
-
-    torch.manual_seed(0)
-    ckpt = tmp_path / "tiny.pt"
-    save_checkpoint(ckpt, build_model("tiny").eval())
-    plain, _ = make_matcher(f"ckpt:{ckpt}+2way")
-    sharp, note = make_matcher(f"ckpt:{ckpt}+sharp+2way")
-    assert plain.options.max_fine_std is None and sharp.options.max_fine_std == DEFAULT_MAX_FINE_STD
-    assert sharp.options.two_way_fine
-    assert f"fine std <= {DEFAULT_MAX_FINE_STD}" in note
-    sample = load_dataset(tiny_dataset)[0]
-    plain, sharp = (m.with_options(replace(m.options, threshold=0.0)) for m in (plain, sharp))
-    # a limit at the median std of the coarse matches keeps about half of them
-    a = plain.match(sample.image0, sample.image1)
-    pair = prepare_pair(sample.image0, sample.image1)
-    coarse, state = plain._run_coarse(pair.tensor0, pair.tensor1)
-    _, std = plain.fine_refine(state, *plain.coarse_matches(pair, coarse)[:2])
-    sharp = sharp.with_options(replace(sharp.options, max_fine_std=float(np.median(std))))
-    b = sharp.match(sample.image0, sample.image1)
-    assert 0 < len(b) < len(a) and b.info["fine_std_dropped"] == len(a) - len(b)
-    assert {tuple(p) for p in b.points0} <= {tuple(p) for p in a.points0}
-    # the results journal keys each suffix's settings
-    prints = {matcher_fingerprint(f"ckpt:{ckpt}{s}") for s in ("", "+2way", "+sharp", "+2way+sharp")}
-    assert len(prints) == 4
-    with pytest.raises(InputError, match=r"\+sharp applies to LoFTR"):
-        make_matcher("sift+sharp+coherent")
-
-
 class InterruptedMatcher(FixedErrorMatcher):
     """FixedErrorMatcher that counts its calls and, with ``fail_at``, raises at that call (an eval
     killed half-way)."""
@@ -418,54 +277,3 @@ def test_journal_reuses_ortho_lines_only_under_the_same_placement(tmp_path, monk
     later = ev.ResultsJournal(tmp_path / "results.jsonl", EvalConfig())
     assert later.earlier(tmp_path / "ortho", "ortho", "m", "fp", "ortho") == {}
     assert 0 in later.earlier(tmp_path / "perspective", "perspective", "m", "fp", "perspective")
-
-
-def test_coherent_suffix_wraps_any_matcher_and_keys_its_own_results():
-    from nacmosaic.match.coherence import CoherentMatcher
-    from training.evaluation.specs import matcher_fingerprint, matcher_label, split_spec
-
-    both = frozenset({"+2way", "+coherent"})
-    assert split_spec("loftr+coherent+2way") == ("loftr", both) == split_spec("loftr+2way+coherent")
-    assert matcher_label("onnx:models/v7.json+coherent+2way") == "onnx:v7+2way+coherent"
-    assert matcher_label("loftr+coherent+sharp+2way") == "loftr+2way+sharp+coherent"
-    matcher, note = make_matcher("sift+coherent")
-    assert isinstance(matcher, CoherentMatcher) and note.endswith("motion-coherence filter")
-    assert matcher_fingerprint("sift+coherent") != matcher_fingerprint("sift")
-    with pytest.raises(InputError, match="applies to LoFTR"):
-        make_matcher("sift+2way+coherent")
-
-
-def test_dense_spec_shifts_the_grid_and_scales_the_coherence_filter(tiny_dataset, tmp_path):
-    from dataclasses import replace
-
-    import torch
-
-    from nacmosaic.match.coherence import CoherenceConfig
-    from nacmosaic.match.options import DEFAULT_MAX_FINE_STD, DENSE_GRID_SHIFTS, DENSE_MAX_FINE_STD
-    from training.checkpoint import save_checkpoint
-    from synth.dataset import load_dataset
-    from training.evaluation.specs import matcher_fingerprint, matcher_label
-    from training.model import build_model
-
-    torch.manual_seed(0)
-    ckpt = tmp_path / "tiny.pt"
-    save_checkpoint(ckpt, build_model("tiny").eval())
-    dense, note = make_matcher(f"ckpt:{ckpt}+coherent+dense")
-    assert dense.inner.grid_shifts == DENSE_GRID_SHIFTS == 4 and "4 half-cell shifts" in note
-    assert dense.config == CoherenceConfig().for_density(4)
-    assert make_matcher(f"ckpt:{ckpt}+coherent")[0].config == CoherenceConfig()
-    # +sharp takes the limit chosen for the grid it runs on
-    assert make_matcher(f"ckpt:{ckpt}+dense+sharp")[0].options.max_fine_std == DENSE_MAX_FINE_STD
-    assert make_matcher(f"ckpt:{ckpt}+sharp")[0].options.max_fine_std == DEFAULT_MAX_FINE_STD != DENSE_MAX_FINE_STD
-    assert matcher_label(f"ckpt:{ckpt}+coherent+2way+dense") == "ckpt:tiny+dense+2way+coherent"
-    # the torch matcher pools the shifted grids too: image0 points at all four phases of the 8 px grid
-    sample = load_dataset(tiny_dataset)[0]
-    raw = make_matcher(f"ckpt:{ckpt}+dense")[0]
-    raw = raw.with_options(replace(raw.options, threshold=0.0))
-    m = raw.match(sample.image0, sample.image1)
-    assert {tuple(p) for p in np.unique(m.points0 % 8, axis=0)} == {(0, 0), (4, 0), (0, 4), (4, 4)}
-    prints = {matcher_fingerprint(f"ckpt:{ckpt}{s}") for s in ("+coherent", "+dense+coherent", "+dense",
-                                                               "+sharp", "+dense+sharp")}
-    assert len(prints) == 5
-    with pytest.raises(InputError, match=r"\+dense applies to LoFTR"):
-        make_matcher("sift+dense")
