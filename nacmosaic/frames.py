@@ -27,7 +27,10 @@ from rasterio.windows import Window
 from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
 from nacbase.geo import map_to_pixel_centre
 from nacbase.rasters import open_raster
-from nacmosaic.sun import FrameSun, label_tags, read_sun_csv, sun_from_tags
+from nacmosaic.products import Product, describe_product
+from nacmosaic.products.pixels import read_pixels
+from nacmosaic.products.product import check_readable
+from nacmosaic.sun import FrameSun, label_tags, read_sun_csv, sun_for_frame
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +62,9 @@ class Frame:
     ``transform`` maps pixel corners to metres in ``crs`` (rasterio ``Affine``). A frame without
     georeferencing has ``georeferenced=False`` and is placed in the pixel frame of the first frame.
     ``nodata`` is the declared nodata value (None if none); per-pixel validity comes from GDAL's
-    mask (nodata, mask band or alpha) and finiteness.
+    mask (nodata, mask band or alpha) and finiteness, and from the product's special values.
+    ``product``: what the label says the file is (kind, product id, units, pixel model: EDR
+    decompanding, CDR scaling, special pixels, NAC-R mirroring), see :mod:`nacmosaic.products`.
     """
 
     path: Path
@@ -71,6 +76,7 @@ class Frame:
     nodata: float | None
     sun: FrameSun | None
     georeferenced: bool
+    product: Product | None = None
 
     @property
     def name(self) -> str:
@@ -86,14 +92,18 @@ class Frame:
 def open_frame(path: str | os.PathLike, sun_table: Mapping[str, FrameSun] | None = None) -> Frame:
     """Open ``path`` as a :class:`Frame` (reads the header only).
 
-    Sun geometry: the label first, else ``sun_table`` (keyed by file name or path), else None.
-    Raises :class:`UnsupportedFormatError` for files GDAL cannot read as rasters.
+    The product kind comes from the file's label (:func:`nacmosaic.products.describe_product`),
+    not its extension. Sun geometry: ``sun_table`` (keyed by file name, path or stem: an explicit
+    table wins), else the label, else None. Raises :class:`UnsupportedFormatError` for files GDAL
+    cannot read as rasters, and the products' errors for a truncated label or an EDR whose
+    companding cannot be inverted.
     """
     p = Path(path)
     if not p.exists():
         raise RasterReadError(f"{p}: no such file")
     if p.is_dir():
         raise UnsupportedFormatError(f"{p}: is a directory, expected a raster file")
+    check_readable(p)  # a truncated PDS3 label is named as such, before GDAL tries the file
     try:
         with open_raster(p) as ds:
             if ds.count < 1 or ds.width < MIN_FRAME_SIDE or ds.height < MIN_FRAME_SIDE:
@@ -102,14 +112,17 @@ def open_frame(path: str | os.PathLike, sun_table: Mapping[str, FrameSun] | None
             transform = ds.transform
             georef = crs is not None and not transform.is_identity
             nodata = ds.nodata
-            sun = sun_from_tags(label_tags(ds))
+            product = describe_product(p, ds)
+            sun = sun_for_frame(label_tags(ds), crs if georef else None, transform, ds.width, ds.height)
             frame = Frame(p, crs if georef else None, transform, ds.width, ds.height,
-                          ds.dtypes[0], None if nodata is None else float(nodata), sun, georef)
+                          ds.dtypes[0], None if nodata is None else float(nodata), sun, georef, product)
     except RasterioIOError as err:
         raise UnsupportedFormatError(f"{p}: not a raster GDAL can read ({_first_line(err)})") from None
     except (RasterioError, CPLE_BaseError) as err:  # GDAL errors rasterio passes through unwrapped
         raise RasterReadError(f"{p}: {_first_line(err)}") from None
-    if frame.sun is None and sun_table:
+    for warning in product.warnings:
+        log.warning("%s", warning)
+    if sun_table:
         hit = sun_table.get(p.name) or sun_table.get(str(p)) or sun_table.get(p.stem)
         if hit is not None:
             frame = replace(frame, sun=hit)
@@ -214,14 +227,10 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     sx, sy = win_w / out_w, win_h / out_h
     try:
         with open_raster(frame.path) as ds:
-            win = Window(x0, y0, win_w, win_h)
-            kw = dict(window=win, out_shape=(out_h, out_w), resampling=Resampling.average) if dec > 1 else dict(window=win)
-            data = ds.read(1, masked=False, **kw).astype(np.float32, copy=False)
-            mask = ds.read_masks(1, **({**kw, "resampling": Resampling.nearest} if dec > 1 else kw)) > 0
+            data, mask = read_pixels(ds, _pixels(frame), frame.width, Window(x0, y0, win_w, win_h),
+                                     (out_h, out_w) if dec > 1 else None)
     except RasterioError as err:
         raise RasterReadError(f"{frame.path}: read failed ({_first_line(err)})") from None
-    mask &= np.isfinite(data)
-    data = np.where(mask, data, 0.0).astype(np.float32)
     # Pixel centres of the (possibly decimated) window buffer.
     map_x = ((np.where(finite, src_x, _OUTSIDE) - x0 + 0.5) / sx - 0.5).astype(np.float32)
     map_y = ((np.where(finite, src_y, _OUTSIDE) - y0 + 0.5) / sy - 0.5).astype(np.float32)
@@ -230,6 +239,10 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     valid = (weight > FULL_MASK_WEIGHT) & finite
     values[~valid] = 0.0
     return values, valid
+
+
+def _pixels(frame: Frame):
+    return frame.product.pixels if frame.product is not None else None
 
 
 def _remap(src: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, interpolation: int) -> np.ndarray:
@@ -270,11 +283,11 @@ def frame_stats(frame: Frame, max_side: int = STATS_MAX_SIDE) -> FrameStats:
     out_w, out_h = max(int(frame.width / dec), MIN_FRAME_SIDE), max(int(frame.height / dec), MIN_FRAME_SIDE)
     try:
         with open_raster(frame.path) as ds:
-            data = ds.read(1, out_shape=(out_h, out_w), resampling=Resampling.nearest).astype(np.float64)
-            mask = ds.read_masks(1, out_shape=(out_h, out_w), resampling=Resampling.nearest) > 0
+            data, mask = read_pixels(ds, _pixels(frame), frame.width, Window(0, 0, frame.width, frame.height),
+                                     (out_h, out_w), Resampling.nearest)
     except RasterioError as err:
         raise RasterReadError(f"{frame.path}: read failed ({_first_line(err)})") from None
-    mask &= np.isfinite(data)
+    data = data.astype(np.float64)
     if not mask.any():
         return FrameStats(0.0, 0.0, 0.0, 0.0, 0.0)
     p1, p50, p99 = np.percentile(data[mask], [1, 50, 99])

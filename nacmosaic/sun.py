@@ -1,8 +1,18 @@
 """Sun geometry of input frames: from label keywords (ISIS3 cube labels, PDS3 labels, our
 GeoTIFF tags) or a sidecar CSV.
 
-Sun azimuth is degrees clockwise from map north, elevation degrees above the horizon
-(docs/conventions.md).
+Sun azimuth is degrees clockwise from grid north (map +y, image up) of the frame's map, elevation
+degrees above the horizon (docs/conventions.md). This module is the one place where label
+conventions are turned into that:
+
+- ``SUB_SOLAR_AZIMUTH`` / ``SubSolarAzimuth`` (PDS, LROC index, ISIS) and ``NORTH_AZIMUTH`` /
+  ``NorthAzimuth`` are degrees clockwise from the image's reference axis (centre to right edge).
+  In a map-projected image the right edge is grid east, so grid azimuth = SUB_SOLAR_AZIMUTH + 90;
+  without a map, the sun clockwise from true north is SUB_SOLAR_AZIMUTH - NORTH_AZIMUTH.
+- ``SubSolarGroundAzimuth`` (ISIS ``campt``) is already clockwise from true north.
+- A true-north azimuth becomes a grid azimuth by adding the grid convergence at the frame
+  centre (:func:`north_to_grid_azimuth`); a :class:`FrameSun` with ``reference="north"`` is one
+  that has no map yet.
 """
 
 from __future__ import annotations
@@ -19,19 +29,30 @@ from rasterio.errors import RasterioError
 
 from nacbase.errors import ParameterError
 
-# Label keywords (ISIS3 cube labels, PDS3 labels, our GeoTIFF tags), compared case-insensitively.
+# Label keywords (ISIS3 cube labels, PDS3 labels, GeoTIFF tags), compared case-insensitively.
 _INCIDENCE_KEYS = ("incidenceangle", "incidence_angle")
-_AZIMUTH_KEYS = ("subsolarazimuth", "sub_solar_azimuth", "subsolargroundazimuth", "solar_azimuth")
+#: clockwise from the image's reference axis (centre to right edge)
+_IMAGE_AZIMUTH_KEYS = ("subsolarazimuth", "sub_solar_azimuth")
+_NORTH_AXIS_KEYS = ("northazimuth", "north_azimuth")
+#: clockwise from true north
+_NORTH_REFERENCED_KEYS = ("subsolargroundazimuth", "solar_azimuth")
+#: grid azimuth of the image's reference axis (the right edge points to grid east)
+RIGHT_EDGE_GRID_AZIMUTH = 90.0
+#: latitude step (degrees) used to find the direction of north on a map
+_NORTH_STEP_DEG = 1e-4
 
 
 @dataclass(frozen=True)
 class FrameSun:
-    """A frame's sun direction, degrees clockwise from map north and degrees above the horizon,
-    and where it came from (``source``: ``label`` or ``sidecar``)."""
+    """A frame's sun direction, degrees clockwise from north and degrees above the horizon, and
+    where it came from (``source``: ``label``, ``index`` or ``sidecar``). ``reference``: ``grid``
+    (clockwise from grid north of the frame's map: the convention) or ``north`` (clockwise from
+    true north at the frame centre, for a frame with no map yet)."""
 
     azimuth_deg: float
     elevation_deg: float
     source: str = "label"
+    reference: str = "grid"
 
 
 def read_sun_csv(path: str | os.PathLike) -> dict[str, FrameSun]:
@@ -56,20 +77,74 @@ def read_sun_csv(path: str | os.PathLike) -> dict[str, FrameSun]:
     return table
 
 
-def sun_from_tags(tags: Mapping[str, object]) -> FrameSun | None:
+def sun_from_tags(tags: Mapping[str, object], map_projected: bool = True) -> FrameSun | None:
     """Find sun geometry in label keywords (nested dicts from JSON label domains allowed).
 
-    Incidence angle i gives elevation 90 - i (flat-surface approximation); the sub-solar azimuth
-    is taken as degrees clockwise from north.
+    Incidence angle i gives elevation 90 - i (flat-surface approximation). ``map_projected``: the
+    image rows run along grid x (a north-up map transform), so an image-referenced
+    ``SUB_SOLAR_AZIMUTH`` gives the grid azimuth directly; otherwise it needs ``NORTH_AZIMUTH``
+    and gives a true-north azimuth (``reference="north"``), or None without it.
     """
     inc = _find_key(tags, _INCIDENCE_KEYS)
-    az = _find_key(tags, _AZIMUTH_KEYS)
-    if inc is None or az is None:
+    if inc is None or not 0.0 <= 90.0 - inc <= 90.0:
         return None
     el = 90.0 - inc
-    if not 0.0 <= el <= 90.0:
-        return None
-    return FrameSun(az % 360.0, el, "label")
+    image_az = _find_key(tags, _IMAGE_AZIMUTH_KEYS)
+    if image_az is not None:
+        if map_projected:
+            return FrameSun((image_az + RIGHT_EDGE_GRID_AZIMUTH) % 360.0, el, "label")
+        north_axis = _find_key(tags, _NORTH_AXIS_KEYS)
+        if north_axis is not None:
+            return FrameSun((image_az - north_axis) % 360.0, el, "label", "north")
+    true_az = _find_key(tags, _NORTH_REFERENCED_KEYS)
+    if true_az is not None:
+        return FrameSun(true_az % 360.0, el, "label", "north")
+    return None
+
+
+def sun_for_frame(tags: Mapping[str, object], crs, transform, width: int, height: int) -> FrameSun | None:
+    """The label's sun for a frame with map ``crs`` and ``transform`` (None for no map), as a grid
+    azimuth whenever the frame has a map (true-north azimuths are turned at the frame centre)."""
+    north_up = crs is not None and transform.b == 0 and transform.d == 0 and transform.a > 0 > transform.e
+    sun = sun_from_tags(tags, map_projected=north_up)
+    if sun is None or sun.reference == "grid" or crs is None:
+        return sun
+    cx, cy = transform * (width / 2.0, height / 2.0)
+    lon, lat = map_to_lonlat(crs, cx, cy)
+    return north_to_grid(sun, crs, lon, lat)
+
+
+def map_to_lonlat(crs, x: float, y: float) -> tuple[float, float]:
+    """Longitude and latitude (degrees, the CRS's own geographic datum) of map point (x, y) metres."""
+    from pyproj import CRS as PCRS
+    from pyproj import Transformer
+
+    pcrs = PCRS.from_user_input(crs.to_wkt() if hasattr(crs, "to_wkt") else crs)
+    lon, lat = Transformer.from_crs(pcrs, pcrs.geodetic_crs, always_xy=True).transform(x, y)
+    return float(lon), float(lat)
+
+
+def grid_convergence_deg(crs, lon: float, lat: float) -> float:
+    """Grid azimuth of true north (degrees clockwise from grid north, map +y) at (lon, lat)
+    degrees in ``crs``; 0 on the central meridian of a polar stereographic grid."""
+    from pyproj import CRS as PCRS
+    from pyproj import Transformer
+
+    pcrs = PCRS.from_user_input(crs.to_wkt() if hasattr(crs, "to_wkt") else crs)
+    tr = Transformer.from_crs(pcrs.geodetic_crs, pcrs, always_xy=True)
+    step = _NORTH_STEP_DEG if lat + _NORTH_STEP_DEG <= 90.0 else -_NORTH_STEP_DEG
+    x0, y0 = tr.transform(lon, lat)
+    x1, y1 = tr.transform(lon, lat + step)
+    dx, dy = (x1 - x0, y1 - y0) if step > 0 else (x0 - x1, y0 - y1)
+    return math.degrees(math.atan2(dx, dy)) % 360.0
+
+
+def north_to_grid(sun: FrameSun, crs, lon: float, lat: float) -> FrameSun:
+    """``sun`` with a true-north azimuth turned into the grid azimuth of ``crs`` at (lon, lat)."""
+    if sun.reference == "grid":
+        return sun
+    az = (sun.azimuth_deg + grid_convergence_deg(crs, lon, lat)) % 360.0
+    return FrameSun(az, sun.elevation_deg, sun.source, "grid")
 
 
 def _find_key(tree: object, keys: Iterable[str]) -> float | None:

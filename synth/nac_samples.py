@@ -116,7 +116,9 @@ def render_nac_samples(frames_dir: str | Path, truth_path: str | Path,
         with atomic_output(path) as tmp:
             with rasterio.open(tmp, "w", **profile) as ds:
                 ds.write(image, 1)
-                ds.update_tags(INCIDENCE_ANGLE=f"{90.0 - el:.3f}", SUB_SOLAR_AZIMUTH=f"{az:.3f}")
+                # PDS convention: SUB_SOLAR_AZIMUTH is clockwise from the image's right edge, which
+                # on this north-up map is grid east (docs/conventions.md)
+                ds.update_tags(INCIDENCE_ANGLE=f"{90.0 - el:.3f}", SUB_SOLAR_AZIMUTH=f"{(az - 90.0) % 360.0:.3f}")
         records.append(dict(file=path.name, name=NAMES[k], sun=dict(azimuth_deg=az, elevation_deg=el),
                             dem_origin_px=[c0, r0], true_transform=list(true_t)[:6],
                             written_transform=list(written_t)[:6], error_px=[ex, ey],

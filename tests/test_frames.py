@@ -39,19 +39,20 @@ def _ramp(h=40, w=60, dtype=np.float32):
 
 
 def test_open_geotiff_reads_header_and_sun_tags(tmp_path):
+    # SUB_SOLAR_AZIMUTH is clockwise from the image's right edge (PDS): -30 is 60 from grid north
     p = _write(tmp_path / "a.tif", _ramp(dtype=np.uint16), tags=dict(INCIDENCE_ANGLE="87.5", SUB_SOLAR_AZIMUTH="-30"))
     f = open_frame(p)
     assert (f.width, f.height, f.dtype) == (60, 40, "uint16")
     assert f.georeferenced and f.pixel_size == pytest.approx(1.5)
-    assert f.sun == FrameSun(330.0, 2.5, "label")
+    assert f.sun == FrameSun(60.0, 2.5, "label")
 
 
 def test_sun_from_nested_isis_style_label():
     label = {"IsisCube": {"Core": {}, "Mapping": {"ProjectionName": "PolarStereographic"}},
              "Instrument": {"IncidenceAngle": {"value": 84.0, "unit": "DEGREE"},
                             "SubSolarAzimuth": {"value": 190.0, "unit": "DEGREE"}}}
-    assert sun_from_tags(label) == FrameSun(190.0, 6.0, "label")
-    assert sun_from_tags({"INCIDENCE_ANGLE": "86.0 <DEG>", "SUB_SOLAR_AZIMUTH": "12.5 <DEG>"}) == FrameSun(12.5, 4.0, "label")
+    assert sun_from_tags(label) == FrameSun(280.0, 6.0, "label")  # right-edge referenced: +90 on a map
+    assert sun_from_tags({"INCIDENCE_ANGLE": "86.0 <DEG>", "SUB_SOLAR_AZIMUTH": "12.5 <DEG>"}) == FrameSun(102.5, 4.0, "label")
     assert sun_from_tags({"INCIDENCE_ANGLE": "86"}) is None  # azimuth missing: unknown
 
 
