@@ -22,12 +22,15 @@ from nacbase.atomic import check_output_path
 from nacbase.errors import InputError, NacMosaicError, ParameterError, RegistrationError
 from nacbase.progress import track
 from nacmosaic.compose import ComposeConfig, write_mosaic
+from nacmosaic.engine import check_engine_options, open_engine
 from nacmosaic.frames import Frame, FrameStats, frame_stats, open_frame, open_frames
 from nacmosaic.grid import mosaic_grid
 from nacmosaic.match_pictures import write_match_pictures
+from nacmosaic.matcher_spec import MatcherSpec
 from nacmosaic.overlap import footprint, isolated_frames, overlap_pairs
 from nacmosaic.pair_cache import PairCache
-from nacmosaic.register import NO_OVERLAP, PairRegistration, RegistrationConfig, register_pair
+from nacmosaic.pair_tasks import PairTask, run_pair_task
+from nacmosaic.register import NO_OVERLAP, PairRegistration, RegistrationConfig
 from nacmosaic.report import BuildRecord, build_report, preview_path, report_path, write_json, write_preview
 from nacmosaic.solve import TONES, adjust_frames, tone_gains
 
@@ -50,7 +53,10 @@ SHIFT_SLACK_PX = 8
 class BuildConfig:
     """Options of ``nacmosaic build`` (see the CLI help for each). Lengths: ``res`` and
     ``search_margin_m`` in metres of the mosaic CRS. ``matcher`` None = the learned model when
-    installed, else SIFT. ``anchor``: a frame's file name, stem or 0-based index."""
+    installed, else SIFT. ``anchor``: a frame's file name, stem or 0-based index. ``workers``:
+    processes of a local Dask cluster running pair registration and compositing tiles (1 = this
+    process alone); ``scheduler``: address of a running ``dask.distributed`` scheduler to use
+    instead (see :mod:`nacmosaic.engine`)."""
 
     crs: str | None = None
     res: float | None = None
@@ -61,8 +67,12 @@ class BuildConfig:
     require_connected: bool = False
     tone: str = "none"
     sun_csv: Path | None = None
+    index: Path | None = None  # LROC CUMINDEX.TAB: sun geometry by product id (nacmosaic.index_sun)
+    index_label: Path | None = None  # its PDS3 label, when not beside it
     matches_dir: Path | None = None
     overwrite: bool = False
+    workers: int = 1
+    scheduler: str | None = None
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     compose: ComposeConfig = field(default_factory=ComposeConfig)
 
@@ -74,19 +84,43 @@ class BuildConfig:
             raise ParameterError("tone", f"{self.tone!r}: choose one of {', '.join(TONES)}")
         if not self.search_margin_m >= 0:
             raise ParameterError("search_margin_m", f"{self.search_margin_m}: must be >= 0 metres")
+        check_engine_options(self.workers, self.scheduler)
+        if self.index is not None:
+            from nacmosaic.products.cumindex import label_beside
+
+            if not Path(self.index).is_file():
+                raise ParameterError("index", f"{self.index}: no such file")
+            label_beside(self.index, self.index_label)
 
 
-def build_mosaic(inputs: Sequence[str | Path], output: str | Path, config: BuildConfig = BuildConfig()) -> dict:
+def build_mosaic(inputs: Sequence[str | Path], output: str | Path, config: BuildConfig = BuildConfig(),
+                 engine=None) -> dict:
     """Register and mosaic ``inputs`` into the COG ``output``; also writes ``<out>.report.json``
-    and ``<out>.preview.png`` (and match pictures with ``matches_dir``). Returns the report."""
+    and ``<out>.preview.png`` (and match pictures with ``matches_dir``). Returns the report.
+    ``engine`` (:mod:`nacmosaic.engine`) runs pair registration and compositing tiles; None = the
+    one ``config.workers`` / ``config.scheduler`` name, opened and closed here. Every engine
+    writes the same bytes."""
     t_start = time.perf_counter()
     inputs, output = [Path(p) for p in inputs], Path(output)
     validate(inputs, output, config)
+    if engine is None:
+        with open_engine(config.workers, config.scheduler) as opened:
+            return _build(inputs, output, config, opened, t_start)
+    return _build(inputs, output, config, engine, t_start)
+
+
+def _build(inputs: list[Path], output: Path, config: BuildConfig, engine, t_start: float) -> dict:
+    """The stages of :func:`build_mosaic`, on validated arguments (``t_start``: its start time)."""
     workdir = output.with_name(output.name + ".work")
 
     matcher, matcher_name = choose_matcher(config.matcher)
+    matcher_spec = MatcherSpec.of(matcher_name, matcher)
     record = BuildRecord(inputs, output, config, matcher_name)
     frames, stats = load_frames(inputs, config.sun_csv)
+    if config.index is not None:
+        from nacmosaic.index_sun import with_index_sun
+
+        frames = with_index_sun(frames, config.index, config.index_label, parse_crs(config.crs) or frames[0].crs)
     record.frames, record.stats, record.ref_index = with_reference(frames, stats, config.reference)
     anchor = anchor_index(config.anchor, frames)
     record.grid = mosaic_grid(record.frames, parse_crs(config.crs), config.res,
@@ -98,12 +132,12 @@ def build_mosaic(inputs: Sequence[str | Path], output: str | Path, config: Build
         raise ParameterError("anchor", f"{config.anchor}: that frame overlaps no other frame")
 
     workdir.mkdir(parents=True, exist_ok=True)
-    record.results = register_pairs(record, pairs, matcher, margin_px, PairCache(workdir))
+    record.results = register_pairs(record, pairs, matcher_spec, margin_px, PairCache(workdir), engine)
     record.solution = adjust_frames(record.frames, record.results, config.registration.model, anchor,
                                     record.ref_index, record.excluded, config.require_connected, record.grid)
     record.gains = tone_gains(len(record.frames), record.results, config.tone, record.solution.anchors)
     record.mosaic = write_mosaic(frames, stats, record.solution.transforms, record.gains, record.grid, output,
-                                 config.compose, workdir)
+                                 config.compose, workdir, engine)
     write_preview(output, preview_path(output))
     if config.matches_dir:
         record.match_pictures = write_match_pictures(record.frames, record.grid, record.results,
@@ -218,21 +252,28 @@ def max_shift_px(margin_px: float) -> float:
     return MAX_SHIFT_MARGINS * margin_px + SHIFT_SLACK_PX
 
 
-def register_pairs(record: BuildRecord, pairs, matcher, margin_px: float, cache: PairCache) -> list[PairRegistration]:
-    """Register every overlapping pair of ``record.frames``, reusing results in ``cache``."""
+def register_pairs(record: BuildRecord, pairs, matcher_spec: MatcherSpec, margin_px: float, cache: PairCache,
+                   engine) -> list[PairRegistration]:
+    """Register every overlapping pair of ``record.frames``, reusing results in ``cache``; the
+    pairs not cached run as tasks on ``engine`` and are cached as their results arrive."""
     config, frames, stats, grid = record.config.registration, record.frames, record.stats, record.grid
-    results = []
-    for pair in track(pairs, "register pairs", len(pairs)):
-        fi, fj = frames[pair.i], frames[pair.j]
-        key = cache.key(fi, fj, pair.window, grid, record.matcher_name, config)
-        r = cache.load(key, pair.i, pair.j)
-        if r is None:
-            r = register_pair(fi, fj, grid, pair.window, matcher, config,
-                              (stats[pair.i].shadow_level, stats[pair.j].shadow_level), pair.i, pair.j,
-                              max_shift_px=max_shift_px(margin_px))
-            cache.save(key, r)
-        level = logging.INFO if r.accepted or r.reason == NO_OVERLAP else logging.WARNING
-        log.log(level, "pair %s - %s: %s (%d matches, %d inliers, RMS %.2f px)", fi.name, fj.name,
-                "accepted" if r.accepted else f"rejected: {r.reason}", r.matches, r.inliers, r.rms)
-        results.append(r)
+    keys = [cache.key(frames[p.i], frames[p.j], p.window, grid, record.matcher_name, config) for p in pairs]
+    results = [cache.load(key, p.i, p.j) for key, p in zip(keys, pairs)]
+    todo = [n for n, r in enumerate(results) if r is None]
+    for r in results:
+        if r is not None:
+            _log_pair(frames, r, " (cached)")
+    tasks = [PairTask(frames[pairs[n].i], frames[pairs[n].j], grid, pairs[n].window, config,
+                      (stats[pairs[n].i].shadow_level, stats[pairs[n].j].shadow_level), pairs[n].i, pairs[n].j,
+                      max_shift_px(margin_px)) for n in todo]
+    for n, r in zip(todo, engine.map(run_pair_task, tasks, "register pairs", matcher_spec)):
+        cache.save(keys[n], r)
+        results[n] = r
+        _log_pair(frames, r)
     return results
+
+
+def _log_pair(frames, r: PairRegistration, note: str = "") -> None:
+    level = logging.INFO if r.accepted or r.reason == NO_OVERLAP else logging.WARNING
+    log.log(level, "pair %s - %s: %s (%d matches, %d inliers, RMS %.2f px)%s", frames[r.i].name, frames[r.j].name,
+            "accepted" if r.accepted else f"rejected: {r.reason}", r.matches, r.inliers, r.rms, note)

@@ -24,9 +24,9 @@ from rasterio.windows import Window
 
 from nacbase.atomic import atomic_output
 from nacbase.errors import OutputError, ParameterError
-from nacbase.progress import track
 from nacbase.rasters import open_raster
 from nacmosaic.blend import get_blender
+from nacmosaic.engine import SerialEngine
 from nacmosaic.frames import Frame, FrameStats
 from nacmosaic.grid import EDGE_TOLERANCE_PX, MosaicGrid, frame_edge_points, frame_to_grid
 from nacmosaic.transforms import apply, shift_matrix
@@ -91,9 +91,10 @@ class WrittenMosaic:
 
 
 def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transforms, gains, grid: MosaicGrid,
-                 output: Path, config: ComposeConfig, workdir: Path) -> WrittenMosaic:
+                 output: Path, config: ComposeConfig, workdir: Path, engine=None) -> WrittenMosaic:
     """Composite every placed frame (``transforms``: corrections in working-grid pixels, None =
-    left out) into ``output`` (COG, written atomically; the tiles stream through ``workdir``)."""
+    left out) into ``output`` (COG, written atomically; the tiles stream through ``workdir``;
+    ``engine`` computes them, see :func:`compose`)."""
     keep = [k for k, h in enumerate(transforms) if h is not None and k < len(frames)]
     bboxes = {k: corrected_bbox(frames[k], grid, transforms[k]) for k in keep}
     out_grid, c0, r0 = output_grid(grid, list(bboxes.values()))
@@ -106,7 +107,7 @@ def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transform
                                     (b[0] - c0, b[1] - r0, b[2] - c0, b[3] - r0)))
     dtype, nodata = output_dtype([frames[k] for k in keep])
     tmp = workdir / "mosaic.tiles.tif"
-    counts = compose(placements, out_grid, tmp, dtype, nodata, config)
+    counts = compose(placements, out_grid, tmp, dtype, nodata, config, engine)
     with atomic_output(output) as final_tmp:
         write_cog(tmp, final_tmp)
     tmp.unlink(missing_ok=True)
@@ -154,45 +155,81 @@ def _tiles(width: int, height: int, tile: int):
             yield c, r, min(tile, width - c), min(tile, height - r)
 
 
+@dataclass(frozen=True)
+class TileJob:
+    """One compositing tile: its window ``box`` (col, row, width, height; whole output pixels),
+    computed with ``halo`` pixels of context each side, from the ``placements`` whose bbox
+    reaches that context (in compositing order), into ``dtype`` with ``nodata``."""
+
+    box: tuple[int, int, int, int]
+    halo: int
+    placements: tuple[Placement, ...]
+    grid: MosaicGrid
+    dtype: str
+    nodata: float
+    config: ComposeConfig
+
+
+def _blender(config: ComposeConfig):
+    return get_blender(config.blend, **({"levels": config.levels} if config.blend == "multiband" else {}))
+
+
 def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype: str, nodata: float,
-            config: ComposeConfig = ComposeConfig()) -> dict:
+            config: ComposeConfig = ComposeConfig(), engine=None) -> dict:
     """Blend ``placements`` on ``grid`` into a tiled GeoTIFF at ``dst``, one tile at a time.
 
     Each tile is computed with a halo (context for the pyramid and the edge-distance weights)
-    whose origin sits on the blender's lattice, so tiles join without seams. Returns counts.
+    whose origin sits on the blender's lattice, so tiles join without seams. Tiles are computed
+    by ``engine`` (:mod:`nacmosaic.engine`; None = in this process) and written here, in order,
+    by this process alone. Returns counts.
     """
-    blender = get_blender(config.blend, **({"levels": config.levels} if config.blend == "multiband" else {}))
+    blender = _blender(config)
     ramp = float(config.edge_ramp)
     align = max(blender.align, 1)
     halo = int(math.ceil(max(blender.halo, ramp + RAMP_HALO_PX) / align) * align)
     tile = int(math.ceil(config.tile / align) * align)
     tiles = list(_tiles(grid.width, grid.height, tile))
+    jobs = [TileJob(box, halo, _reaching(placements, box, halo), grid, dtype, nodata, config) for box in tiles]
     written = 0
     try:
         with open_raster(dst, "w", **output_profile(grid, dtype, nodata)) as out:
-            for c, r, w, h in track(tiles, "compose tiles", len(tiles)):
-                hc0, hr0 = c - halo, r - halo
-                hw, hh = w + 2 * halo, h + 2 * halo
-                values, weights = [], []
-                for pl in placements:
-                    bx0, by0, bx1, by1 = pl.bbox
-                    if bx1 < hc0 or by1 < hr0 or bx0 > hc0 + hw or by0 > hr0 + hh:
-                        continue
-                    wp = warp_to_grid(pl.frame, grid, hc0, hr0, hw, hh, pull=pl.pull)
-                    if not wp.valid.any():
-                        continue
-                    values.append(wp.values * np.float32(pl.gain))
-                    weights.append(_weights(wp.values, wp.valid, pl.shadow_level, ramp, config.shadow_weight))
-                block = np.full((h, w), nodata, dtype=dtype)
-                if values:
-                    mosaic, valid = blender(values, weights)
-                    inner = (slice(halo, halo + h), slice(halo, halo + w))
-                    block = to_dtype(mosaic[inner], valid[inner], dtype, nodata)
-                    written += 1
+            blocks = (engine or SerialEngine()).map(compose_tile, jobs, "compose tiles", bounded=True)
+            for (c, r, w, h), (block, has_data) in zip(tiles, blocks):
+                written += has_data
                 out.write(block, 1, window=Window(c, r, w, h))
     except RasterioError as err:
         raise OutputError(f"{dst}: cannot write the mosaic ({err})") from None
     return {"tiles": len(tiles), "tiles_with_data": written, "tile": tile, "halo": halo}
+
+
+def _reaching(placements: Sequence[Placement], box: tuple[int, int, int, int], halo: int) -> tuple[Placement, ...]:
+    """The placements whose bbox touches the tile ``box`` grown by ``halo`` pixels, in order."""
+    c, r, w, h = box
+    hc0, hr0, hw, hh = c - halo, r - halo, w + 2 * halo, h + 2 * halo
+    return tuple(pl for pl in placements
+                 if not (pl.bbox[2] < hc0 or pl.bbox[3] < hr0 or pl.bbox[0] > hc0 + hw or pl.bbox[1] > hr0 + hh))
+
+
+def compose_tile(job: TileJob) -> tuple[np.ndarray, bool]:
+    """The blended tile of ``job`` as a ``(height, width)`` array of its dtype (nodata where no
+    frame is valid), and whether any frame reached it."""
+    c, r, w, h = job.box
+    halo, config = job.halo, job.config
+    hc0, hr0 = c - halo, r - halo
+    hw, hh = w + 2 * halo, h + 2 * halo
+    ramp = float(config.edge_ramp)
+    values, weights = [], []
+    for pl in job.placements:
+        wp = warp_to_grid(pl.frame, job.grid, hc0, hr0, hw, hh, pull=pl.pull)
+        if not wp.valid.any():
+            continue
+        values.append(wp.values * np.float32(pl.gain))
+        weights.append(_weights(wp.values, wp.valid, pl.shadow_level, ramp, config.shadow_weight))
+    if not values:
+        return np.full((h, w), job.nodata, dtype=job.dtype), False
+    mosaic, valid = _blender(config)(values, weights)
+    inner = (slice(halo, halo + h), slice(halo, halo + w))
+    return to_dtype(mosaic[inner], valid[inner], job.dtype, job.nodata), True
 
 
 def _weights(values: np.ndarray, valid: np.ndarray, shadow_level: float, ramp: float, shadow_weight: float) -> np.ndarray:

@@ -9,6 +9,7 @@ lazily.
 from __future__ import annotations
 
 import logging
+import os
 
 import typer
 
@@ -37,12 +38,15 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
     )
     # GDAL reports every failed open at INFO through rasterio; the one-line error says it better.
     logging.getLogger("rasterio").setLevel(logging.WARNING)
+    # Dask logs every worker and connection it opens or closes at INFO; its warnings (a lost worker)
+    # stay. Its loggers are set from its config when it is imported (later, and in each worker).
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
 
 
 def _register_commands() -> None:
-    from nacmosaic.cli import build, evaluate, match, synth, train
+    from nacmosaic.cli import build, evaluate, inspect, match, synth, train
 
-    for module in (synth, train, match, evaluate, build):
+    for module in (synth, train, match, evaluate, build, inspect):
         module.register(app)
 
 

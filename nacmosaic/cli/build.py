@@ -29,7 +29,11 @@ def build_cmd(
     blend: str = typer.Option("multiband", help="multiband, feather or none."),
     tone: str = typer.Option("none", help="none or gain (match brightness across overlaps)."),
     sun_csv: Optional[Path] = typer.Option(None, "--sun",
-                                           help="CSV file,azimuth_deg,elevation_deg for frames without labels."),
+                                           help="CSV file,azimuth_deg,elevation_deg (wins over the index and labels)."),
+    index: Optional[Path] = typer.Option(None, "--index", help="LROC cumulative index CUMINDEX.TAB (or a subset "
+                                         "of its rows): sun geometry for every frame found by product id."),
+    index_label: Optional[Path] = typer.Option(None, "--index-label",
+                                               help="The index's PDS3 label (default: the .LBL beside it)."),
     matches_dir: Optional[Path] = typer.Option(None, "--matches-dir", help="Write one match picture per pair here."),
     tile: int = typer.Option(1024, help="Compositing tile size in pixels (memory grows with its square)."),
     working_size: int = typer.Option(1024, "--working-size", help="Longest side (px) an overlap is matched at."),
@@ -42,6 +46,11 @@ def build_cmd(
                                      f"--grid-shifts {_DENSE.grid_shifts} --two-way-fine --max-fine-std "
                                      f"{_DENSE.max_fine_std:g})."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
+    workers: int = typer.Option(1, "--workers", help="Register pairs and compose tiles in this many worker "
+                                "processes on this machine (a local Dask cluster; 1 = this process only)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run those tasks on the running Dask "
+                                            "scheduler at this address instead, e.g. tcp://HOST:8786 (every "
+                                            "worker must see the frames at the same paths)."),
 ) -> None:
     """Register frames across sun angles and write a seamless georeferenced mosaic (COG), with
     <out>.report.json and <out>.preview.png beside it."""
@@ -55,8 +64,9 @@ def build_cmd(
     # names the parameter, which the CLI words as the flag: keep the parameter names equal
     config = BuildConfig(
         crs=crs, res=res, search_margin_m=search_margin_m, matcher=matcher, anchor=anchor, reference=reference,
-        require_connected=require_connected, tone=tone, sun_csv=sun_csv, matches_dir=matches_dir,
-        overwrite=overwrite,
+        require_connected=require_connected, tone=tone, sun_csv=sun_csv, index=index, index_label=index_label,
+        matches_dir=matches_dir,
+        overwrite=overwrite, workers=workers, scheduler=scheduler,
         registration=replace(RegistrationConfig(), model=model, working_size=working_size,
                              min_inliers=min_inliers, refine_passes=refine_passes,
                              dense_retry=dense_retry),
