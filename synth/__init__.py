@@ -2,7 +2,7 @@
 
 Modules by stage: DEMs -- ``dem_config`` (parameters, presets), ``relief`` (fractal relief,
 massifs), ``craters`` (morphology, population), ``dem`` (the generator), ``dem_io`` (real DEM
-files), ``dem_source`` (file, spec or Dem); rendering -- ``render`` (ortho), ``camera``,
+files), ``dem_source`` (file, spec or Dem); rendering -- ``render`` (ortho), ``shadows`` (cast shadows, solar disk), ``camera``,
 ``raycast``, ``perspective``, ``view_mapping``; pair datasets -- ``pairs`` (ortho),
 ``persp_pairs`` (perspective), ``ground_truth``, ``dataset_manifest`` (format),
 ``dataset_writer`` (resumable writing), ``array_files`` (PNG / .npy), ``dataset`` (loading);

@@ -39,7 +39,7 @@ from synth.dataset_writer import (CORRESPONDENCE_STREAM, begin_dataset, check_ou
                                   pair_rng)
 from synth.dem_source import resolve_dem
 from synth.ground_truth import OrthoMapping, masked_shadow, sample_correspondences
-from synth.render import Sun, render_ortho
+from synth.render import RENDER_VERSION, Sun, render_ortho
 
 log = logging.getLogger(__name__)
 
@@ -194,7 +194,8 @@ def _heights_and_px(dem, pixel_size: float | None) -> tuple[np.ndarray, float]:
 
 def _render_key(heights: np.ndarray, pixel_size: float, photometry: str, noise_std: float, seed: int) -> str:
     h = hashlib.sha1(np.ascontiguousarray(heights).tobytes())
-    h.update(repr((heights.shape, float(pixel_size), photometry, float(noise_std), int(seed))).encode())
+    h.update(repr((heights.shape, float(pixel_size), photometry, float(noise_std), int(seed),
+                   RENDER_VERSION)).encode())
     return h.hexdigest()[:16]
 
 

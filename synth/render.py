@@ -7,6 +7,8 @@ azimuth is degrees clockwise from map north (image up, -y), elevation degrees ab
 The camera looks straight down (nadir, orthographic), so the emission angle of a pixel is the
 angle between its surface normal and +z, and the phase angle is ``90 - elevation`` everywhere.
 There is no sky light: pixels in cast shadow or facing away from the sun get no direct light.
+The sun is the 0.53 deg solar disk by default, so cast shadows have a penumbra (the horizon
+scan and the disk share live in :mod:`synth.shadows`).
 """
 
 from __future__ import annotations
@@ -18,8 +20,13 @@ import cv2
 import numpy as np
 
 from nacbase.errors import InputError
+from synth.shadows import point_shadow
+from synth.shadows import sunlit_fraction as _disk_sunlit_fraction
 
 PHOTOMETRY: tuple[str, ...] = ("lunar_lambert", "lommel_seeliger", "lambert")
+#: Changes whenever the same inputs render different pixels, so caches of renders can key on it
+#: (2: cast shadows on exact sun lines, solar-disk penumbra by default).
+RENDER_VERSION = 2
 DTYPES: tuple[str, ...] = ("uint8", "uint16")
 
 #: Percentile of the lit, unshadowed nadir radiance that the default exposure maps to full scale.
@@ -29,13 +36,6 @@ BOUNCE_SIGMA_PX = 8.0
 
 # McEwen (1996) lunar-Lambert limb-darkening polynomial L(phase), phase in degrees.
 _MCEWEN_L = (1.0, -0.019, 2.42e-4, -1.46e-6)
-# Shadow scan height tolerance: this fraction of the largest height (float32 round-off) plus
-# this fraction of the scan's total sun-line drop, so flat or exactly grazing terrain is not
-# self-shadowed.
-_SHADOW_HEIGHT_RTOL = 1e-6
-_SHADOW_DROP_RTOL = 1e-9
-# Elements per block of sun lines in the shadow scan (bounds temporary memory to tens of MB).
-_SHADOW_BLOCK_ELEMENTS = 1 << 21
 # The default exposure's percentile is taken over about this many samples (a regular subgrid).
 _EXPOSURE_SAMPLES = 1e6
 
@@ -144,67 +144,45 @@ def reflectance(cos_i, cos_e, phase_deg, model: str = "lunar_lambert") -> np.nda
     return (w * ls + (1.0 - w) * ci_pos).astype(np.float32, copy=False)
 
 
-def cast_shadow_mask(heights, pixel_size, sun: Sun) -> np.ndarray:
-    """Cast-shadow mask, bool (H, W), True where terrain towards the sun rises above the sun line.
+def _sun_direction(sun: Sun) -> tuple[float, float]:
+    """Unit horizontal direction towards the sun in image axes (x right, y down)."""
+    az = math.radians(sun.azimuth_deg)
+    return math.sin(az), -math.cos(az)
 
-    Vectorised horizon scan: the grid is turned by a multiple of 90 deg so that the sun lies
-    within 45 deg of +x, every pixel is assigned to a digital line of slope
-    ``dy/dx`` of the sun direction (one-pixel column steps, row offset rounded), and a reverse
-    cumulative max of ``h - t tan(el)`` (``t`` = position along the sun direction, metres) runs
-    along each line. A pixel is shadowed when some pixel nearer the sun on its line has a larger
-    value. Pixels sit on the exact lines to within half a pixel across the sun direction; terrain
-    outside the grid casts no shadow. Elevation 90 gives no cast shadows.
+
+def cast_shadow_mask(heights, pixel_size, sun: Sun) -> np.ndarray:
+    """Cast-shadow mask of a point sun, bool (H, W): True where terrain nearer the sun rises
+    above the sun line through the pixel centre.
+
+    Horizon scan on the exact sun lines at sub-pixel precision (:mod:`synth.shadows`): each
+    pixel is tested on the line through its own centre, heights interpolated linearly across
+    one pixel, at every azimuth. The terrain is the grid continued by one pixel by linear
+    extrapolation; beyond that nothing casts a shadow (border pixels are approximate).
+    Elevation 90 gives no cast shadows.
     """
     h, ps = check_heights(heights, pixel_size)
     if not isinstance(sun, Sun):
         raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
     if sun.elevation_deg >= 90.0:
         return np.zeros(h.shape, bool)
-    tan_el = math.tan(math.radians(sun.elevation_deg))
-    v = sun.vector_image()
-    d = np.array([v[0], v[1]])
-    d /= np.hypot(d[0], d[1])
-    # np.rot90(a, 1) maps pixel (x, y) to (y, W-1-x), so a direction (dx, dy) becomes (dy, -dx).
-    dirs = [d]
-    for _ in range(3):
-        px, py = dirs[-1]
-        dirs.append(np.array([py, -px]))
-    k = int(np.argmax([q[0] for q in dirs]))
-    ux, uy = dirs[k]
-    hr = np.ascontiguousarray(np.rot90(h, k))
-    out = _shadow_scan_east(hr, ps, ux, uy, tan_el)
-    return np.ascontiguousarray(np.rot90(out, -k))
+    return point_shadow(h, ps, _sun_direction(sun), sun.elevation_deg)
 
 
-def _shadow_scan_east(h: np.ndarray, ps: float, ux: float, uy: float, tan_el: float) -> np.ndarray:
-    """Horizon scan for a sun direction (ux, uy) in image axes with ux > 0 and |uy| <= ux."""
-    rows, cols = h.shape
-    slope = uy / ux
-    col = np.arange(cols)
-    off = np.rint(col * slope).astype(np.int64)  # row offset of each column on a line
-    line_lo = -int(off.max())
-    line_hi = rows - 1 - int(off.min())
-    flat = h.reshape(-1)
-    out = np.zeros(rows * cols, bool)
-    # Height tolerance so that exactly flat or exactly grazing terrain is not self-shadowed.
-    eps = _SHADOW_HEIGHT_RTOL * (1.0 + float(np.max(np.abs(h)))) + _SHADOW_DROP_RTOL * ps * cols * tan_el
-    col_term = (col * ux * ps * tan_el)[None, :]
-    block = max(1, _SHADOW_BLOCK_ELEMENTS // cols)
-    for start in range(line_lo, line_hi + 1, block):
-        lines = np.arange(start, min(start + block, line_hi + 1))
-        r = lines[:, None] + off[None, :]
-        inside = (r >= 0) & (r < rows)
-        idx = np.where(inside, r * cols + col[None, :], 0)
-        g = flat[idx].astype(np.float64)
-        g -= col_term + (r * (uy * ps * tan_el))
-        g[~inside] = -np.inf
-        # Max over pixels strictly nearer the sun (larger column) on the same line.
-        upstream = np.empty_like(g)
-        upstream[:, -1] = -np.inf
-        upstream[:, :-1] = np.maximum.accumulate(g[:, :0:-1], axis=1)[:, ::-1]
-        shade = upstream > g + eps
-        out[idx[inside]] = shade[inside]
-    return out.reshape(rows, cols)
+def sunlit_fraction(heights, pixel_size, sun: Sun, sun_disk: bool = True) -> np.ndarray:
+    """Share of direct sunlight that clears the terrain, float32 (H, W) in [0, 1].
+
+    ``sun_disk=True``: the share of the solar disk (radius :data:`synth.shadows.SUN_RADIUS_DEG`)
+    above each pixel's horizon in the sun's azimuth, so cast-shadow edges get their penumbra
+    (at elevation ``e`` an occluder of height ``z`` spreads it over about
+    ``z (1/tan(e - r) - 1/tan(e + r))`` metres). ``sun_disk=False``: a point sun, 0 where
+    :func:`cast_shadow_mask` is True, else 1. Self-shadowing (``cos_i <= 0``) is not included.
+    """
+    h, ps = check_heights(heights, pixel_size)
+    if not isinstance(sun, Sun):
+        raise InputError(f"sun: expected a Sun, got {type(sun).__name__}")
+    if not sun_disk or sun.elevation_deg >= 90.0:
+        return (~cast_shadow_mask(h, ps, sun)).astype(np.float32)
+    return _disk_sunlit_fraction(h, ps, _sun_direction(sun), sun.elevation_deg)
 
 
 def default_exposure(heights, pixel_size, sun: Sun, photometry: str = "lunar_lambert",
@@ -320,8 +298,10 @@ class OrthoRender:
 
     ``radiance``: float32 (H, W) relative I/F (unit albedo = 1) including bounce light, before
     gain, noise and quantisation. ``image``: uint8/uint16 (H, W). ``shadow``: bool (H, W), True
-    where no direct sunlight arrives (cast shadow or ``cos_i <= 0``). ``exposure``: the radiance
-    that was mapped to full scale.
+    where no direct sunlight arrives (umbra of a cast shadow or ``cos_i <= 0``; the penumbra
+    counts as lit). ``exposure``: the radiance that was mapped to full scale. ``sunlit``: float32
+    (H, W) share of the direct sunlight that clears the terrain (:func:`sunlit_fraction`; all 1
+    without cast shadows), None when not computed.
     """
 
     radiance: np.ndarray
@@ -329,6 +309,7 @@ class OrthoRender:
     shadow: np.ndarray
     sun: Sun
     exposure: float = field(default=1.0)
+    sunlit: np.ndarray | None = None
 
 
 def check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, noise_std, dtype, exposure,
@@ -345,14 +326,16 @@ def check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, nois
 
 def render_ortho(heights, pixel_size, sun: Sun, photometry="lunar_lambert", shadows=True,
                  bounce=0.0, albedo=None, gain=1.0, noise_std=0.0, dtype="uint8", exposure=None,
-                 seed=None, photons_full_scale=None) -> OrthoRender:
+                 seed=None, photons_full_scale=None, sun_disk=True) -> OrthoRender:
     """Render a DEM as seen by a nadir orthographic camera, one image pixel per DEM pixel.
 
     ``heights`` float (H, W) metres, ``pixel_size`` metres/pixel, ``photometry`` one of
     :data:`PHOTOMETRY`, ``shadows`` enables cast shadows (self-shadowing ``cos_i <= 0`` always
     applies), ``bounce`` the terrain-bounce fraction (see :func:`bounce_field`), ``albedo``
     optional (H, W) multiplier, ``exposure`` the radiance mapped to full scale (None:
-    :func:`default_exposure`). Sensor parameters as in :func:`quantise`.
+    :func:`default_exposure`). ``sun_disk``: the sun is the 0.53 deg solar disk, so cast-shadow
+    edges get a penumbra (direct light times :func:`sunlit_fraction`); False gives the hard edge
+    of a point sun. Sensor parameters as in :func:`quantise`.
     """
     h, ps, alb = check_render_inputs(heights, pixel_size, sun, photometry, bounce, gain, noise_std, dtype,
                                      exposure, photons_full_scale, albedo)
@@ -362,12 +345,15 @@ def render_ortho(heights, pixel_size, sun: Sun, photometry="lunar_lambert", shad
     if exposure is None:
         exposure = _exposure_of(direct, sun, photometry)
     shadow = cos_i <= 0
+    sunlit = np.ones(h.shape, np.float32)
     if shadows:
-        shadow |= cast_shadow_mask(h, ps, sun)
+        sunlit = sunlit_fraction(h, ps, sun, sun_disk)
+        shadow |= sunlit <= 0
+        direct *= sunlit
     direct[shadow] = 0.0
     radiance = direct
     if bounce > 0:
         extra = bounce_field(direct, bounce)
         radiance = direct + (extra if alb is None else extra * alb)
     image = quantise(radiance, exposure, gain, noise_std, dtype, seed, photons_full_scale)
-    return OrthoRender(radiance.astype(np.float32, copy=False), image, shadow, sun, float(exposure))
+    return OrthoRender(radiance.astype(np.float32, copy=False), image, shadow, sun, float(exposure), sunlit)
