@@ -8,11 +8,18 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Iterator, Sequence
 
 from nacbase.errors import OutputError
+
+#: what tempfile.mkstemp puts between prefix and suffix (8 characters of this alphabet)
+_RANDOM_PART = r"[a-z0-9_]{8}"
+#: side files a format driver may add to a temporary's name while writing it (GDAL's COG driver
+#: builds overviews in ``NAME.ovr.tmp`` and ``NAME.msk.ovr.tmp``; ``.aux.xml`` holds statistics)
+_DRIVER_SIDE_FILES = r"(\.msk)?(\.ovr\.tmp|\.ovr|\.aux\.xml)?"
 
 
 def check_output_path(
@@ -48,9 +55,7 @@ def atomic_output(final_path: str | os.PathLike, suffix: str | None = None) -> I
     """
     final = Path(final_path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    if suffix is None:
-        suffix = "".join(final.suffixes) or ".tmp"
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=suffix, dir=final.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=_suffix(final, suffix), dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -61,6 +66,32 @@ def atomic_output(final_path: str | os.PathLike, suffix: str | None = None) -> I
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, final)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        for leftover in [tmp, *_driver_side_files(tmp)]:
+            with contextlib.suppress(FileNotFoundError):
+                leftover.unlink()
         raise
+
+
+def _suffix(final: Path, suffix: str | None) -> str:
+    return ("".join(final.suffixes) or ".tmp") if suffix is None else suffix
+
+
+def _driver_side_files(tmp: Path) -> list[Path]:
+    pattern = re.compile(re.escape(tmp.name) + _DRIVER_SIDE_FILES + "$")
+    return [p for p in tmp.parent.glob(glob_escape(tmp.name) + ".*") if pattern.match(p.name)]
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob's special characters ([, ], *, ?) made literal."""
+    return re.sub(r"([\[\]*?])", r"[\1]", name)
+
+
+def stale_temporaries(final_path: str | os.PathLike, suffix: str | None = None) -> list[Path]:
+    """The temporaries :func:`atomic_output` (with the same ``suffix``) made for ``final_path``
+    that are still there (a killed run's: hidden ``.STEM.XXXXXXXX.SUFFIX`` siblings and the
+    driver side files beside them, e.g. ``.ovr.tmp``). Only remove them while no other process
+    can be writing ``final_path``."""
+    final = Path(final_path)
+    prefix = f".{final.stem}."
+    pattern = re.compile(re.escape(prefix) + _RANDOM_PART + re.escape(_suffix(final, suffix)) + _DRIVER_SIDE_FILES + "$")
+    return sorted(p for p in final.parent.glob(glob_escape(prefix) + "*") if pattern.match(p.name) and p.is_file())

@@ -92,7 +92,10 @@ class Feather:
 
 class Multiband:
     """Laplacian-pyramid blending (Burt and Adelson) along hard seams chosen by weight: fine
-    detail switches sharply at the seam, brightness differences fade over ~2**levels pixels."""
+    detail switches sharply at the seam, brightness differences fade over ~2**levels pixels.
+    The band-pass sum can ring past every input at a sharp edge (negative I/F beside a bright
+    rim), so each output pixel is clamped to the range of the frames valid there
+    (:func:`clamp_to_inputs`)."""
 
     def __init__(self, levels: int = 5) -> None:
         self.levels = int(levels)
@@ -124,8 +127,22 @@ class Multiband:
         if acc is None:
             return np.zeros(shape, np.float32), valid
         bands = [a / np.maximum(n, _MIN_NORM) for a, n in zip(acc, norm)]
-        out = collapse(bands)
+        out = clamp_to_inputs(collapse(bands), values, weights)
         return np.where(valid, out, 0.0).astype(np.float32), valid
+
+
+def clamp_to_inputs(out: np.ndarray, values: Sequence[np.ndarray], weights: Sequence[np.ndarray]) -> np.ndarray:
+    """``out`` limited, pixel by pixel, to the smallest and largest of the ``values`` whose
+    weight is > 0 there (the frames contributing to that pixel); pixels no frame covers are
+    left as they are."""
+    lo = np.full(out.shape, np.inf, np.float32)
+    hi = np.full(out.shape, -np.inf, np.float32)
+    for v, w in zip(values, weights):
+        inside = w > 0
+        np.minimum(lo, np.where(inside, v, np.inf), out=lo)
+        np.maximum(hi, np.where(inside, v, -np.inf), out=hi)
+    covered = lo <= hi
+    return np.where(covered, np.clip(out, np.where(covered, lo, 0), np.where(covered, hi, 0)), out)
 
 
 def _down(img: np.ndarray) -> np.ndarray:

@@ -91,10 +91,10 @@ class WrittenMosaic:
 
 
 def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transforms, gains, grid: MosaicGrid,
-                 output: Path, config: ComposeConfig, workdir: Path, engine=None) -> WrittenMosaic:
+                 output: Path, config: ComposeConfig, scratch: Path, engine=None) -> WrittenMosaic:
     """Composite every placed frame (``transforms``: corrections in working-grid pixels, None =
-    left out) into ``output`` (COG, written atomically; the tiles stream through ``workdir``;
-    ``engine`` computes them, see :func:`compose`)."""
+    left out) into ``output`` (COG, written atomically; the tiles stream through the run's own
+    ``scratch`` file, removed on every way out; ``engine`` computes them, see :func:`compose`)."""
     keep = [k for k, h in enumerate(transforms) if h is not None and k < len(frames)]
     bboxes = {k: corrected_bbox(frames[k], grid, transforms[k]) for k in keep}
     out_grid, c0, r0 = output_grid(grid, list(bboxes.values()))
@@ -106,11 +106,12 @@ def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transform
         placements.append(Placement(frames[k], pull, float(gains[k]), stats[k].shadow_level,
                                     (b[0] - c0, b[1] - r0, b[2] - c0, b[3] - r0)))
     dtype, nodata = output_dtype([frames[k] for k in keep])
-    tmp = workdir / "mosaic.tiles.tif"
-    counts = compose(placements, out_grid, tmp, dtype, nodata, config, engine)
-    with atomic_output(output) as final_tmp:
-        write_cog(tmp, final_tmp)
-    tmp.unlink(missing_ok=True)
+    try:
+        counts = compose(placements, out_grid, scratch, dtype, nodata, config, engine)
+        with atomic_output(output) as final_tmp:
+            write_cog(scratch, final_tmp)
+    finally:
+        scratch.unlink(missing_ok=True)
     counts.update(dtype=dtype, nodata=nodata)
     return WrittenMosaic(out_grid, (c0, r0), counts)
 

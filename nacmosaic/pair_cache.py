@@ -2,7 +2,9 @@
 
 Each pair is one ``.npz`` (written atomically) named by a key that hashes everything its result
 depends on: both input files (path, size, modification time, georeferencing), the overlap
-window, the working grid, the matcher's name and the registration settings.
+window, the working grid, the matcher (its name and the sha256 of its model graphs, so a replaced
+or upgraded model file registers the pairs again), the registration settings and
+:data:`CACHE_VERSION`.
 """
 
 from __future__ import annotations
@@ -19,12 +21,15 @@ import numpy as np
 from nacbase.atomic import atomic_output
 from nacmosaic.frames import Frame
 from nacmosaic.grid import MosaicGrid
+from nacmosaic.matcher_spec import MatcherSpec
 from nacmosaic.register import PairRegistration, RegistrationConfig
 
 log = logging.getLogger(__name__)
 
 #: hex digits of the SHA-256 kept in a cache file's name (80 bits: no collision in any one build)
 KEY_DIGITS = 20
+#: raised when what a cached pair means changes, so older cache files are never read as current
+CACHE_VERSION = 2
 
 
 class PairCache:
@@ -34,14 +39,16 @@ class PairCache:
         self.folder = Path(workdir) / "pairs"
 
     @staticmethod
-    def key(fi: Frame, fj: Frame, window, grid: MosaicGrid, matcher_name: str, config: RegistrationConfig) -> str:
-        """The cache key of registering ``fi`` and ``fj`` over ``window`` (an overlap Footprint)."""
+    def key(fi: Frame, fj: Frame, window, grid: MosaicGrid, matcher: MatcherSpec, config: RegistrationConfig) -> str:
+        """The cache key of registering ``fi`` and ``fj`` over ``window`` (an overlap Footprint)
+        with ``matcher`` (its name and model checksums) under ``config``."""
         def ident(f: Frame):
             st = f.path.stat()
             return [str(f.path.resolve()), st.st_size, st.st_mtime_ns, list(f.transform)[:6]]
 
         blob = json.dumps([ident(fi), ident(fj), asdict(window), list(grid.transform)[:6],
-                           grid.crs.to_wkt() if grid.crs else None, matcher_name, asdict(config)],
+                           grid.crs.to_wkt() if grid.crs else None, matcher.name, matcher.model_sha256,
+                           asdict(config), CACHE_VERSION],
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:KEY_DIGITS]
 

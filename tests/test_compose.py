@@ -45,9 +45,10 @@ def test_identical_frames_blend_to_themselves(name):
 def test_multiband_hides_a_brightness_step_but_keeps_detail():
     img = _texture((128, 192), seed=1)
     bright = img + 40.0
-    w0 = np.zeros_like(img)
+    # both frames cover the whole tile (as across an overlap); the seam runs down column 96
+    w0 = np.full_like(img, 1e-6)
     w0[:, :96] = 1
-    w1 = 1 - w0 + 1e-6
+    w1 = 1 - w0 + 2e-6
     hard, _ = get_blender("none")([img, bright], [w0, w1])
     soft, _ = get_blender("multiband", levels=5)([img, bright], [w0, w1])
     jump_hard = abs(hard[:, 96].mean() - hard[:, 95].mean())
@@ -119,3 +120,39 @@ def test_weights_keep_seams_off_shadows_and_edges():
     assert not w[:, :10].any()
     assert w[100, 12] < 0.1 < w[100, 90]        # rises away from the nodata edge
     assert w[100, 170] < 0.1 * w[100, 90]       # shadow is avoided
+
+
+def _if_frame_file(path, data, x0):
+    """A float32 I/F frame (NaN = nodata) whose column 0 lies at map x = ``x0`` (1 m pixels)."""
+    with rasterio.open(path, "w", driver="GTiff", width=data.shape[1], height=data.shape[0], count=1,
+                       dtype="float32", nodata=float("nan"), crs="EPSG:32610",
+                       transform=Affine(1.0, 0, x0, 0, -1.0, 0.0)) as ds:
+        ds.write(data, 1)
+    return open_frame(path)
+
+
+def test_multiband_stays_within_the_contributing_inputs(tmp_path):
+    # Polar I/F: black shadow (0.0) beside sharp bright rims (0.08); the right frame is 1.6x
+    # brighter. A Laplacian pyramid rings at such edges: the mosaic went negative (issue 23).
+    rng = np.random.default_rng(4)
+    scene = np.zeros((256, 448), np.float32)
+    for _ in range(60):
+        r, c, s = rng.integers(0, 240), rng.integers(0, 430), rng.integers(3, 16)
+        scene[r:r + s, c:c + s] = 0.08
+    scene += 0.004 * _texture(scene.shape, seed=5) / 230.0
+    left, right = scene[:, :288].copy(), scene[:, 160:] * np.float32(1.6)
+    right[200:, :40] = np.nan  # a nodata corner inside the overlap
+    a, b = _if_frame_file(tmp_path / "a.tif", left, 0.0), _if_frame_file(tmp_path / "b.tif", right, 160.0)
+    g = mosaic_grid([a, b])
+    pls = [Placement(f, np.eye(3), 1.0, 0.01, (x0, 0, x0 + w, 256))
+           for f, x0, w in ((a, 0, 288), (b, 160, 288))]
+    dst = tmp_path / "m.tif"
+    compose(pls, g, dst, "float32", float("nan"), ComposeConfig(blend="multiband", tile=128))
+    with rasterio.open(dst) as ds:
+        out = ds.read(1)
+    stack = np.full((2, *scene.shape), np.nan, np.float32)
+    stack[0, :, :288], stack[1, :, 160:] = left, right
+    lo, hi = np.nanmin(stack, axis=0), np.nanmax(stack, axis=0)
+    assert np.isfinite(out).all()
+    assert (out >= lo).all() and (out <= hi).all(), (float((out - lo).min()), float((out - hi).max()))
+    assert out.min() >= 0.0
