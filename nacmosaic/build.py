@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from nacbase.atomic import check_output_path
-from nacbase.errors import InputError, NacMosaicError, ParameterError, RegistrationError
+from nacbase.errors import InputError, ModelError, ParameterError, RegistrationError
 from nacbase.progress import track
 from nacmosaic.compose import ComposeConfig, write_mosaic
 from nacmosaic.engine import check_engine_options, open_engine
@@ -32,7 +32,9 @@ from nacmosaic.pair_cache import PairCache
 from nacmosaic.pair_tasks import PairTask, run_pair_task
 from nacmosaic.register import NO_OVERLAP, PairRegistration, RegistrationConfig
 from nacmosaic.report import BuildRecord, build_report, preview_path, report_path, write_json, write_preview
+from nacmosaic.qgis_project import qgis_output_paths, write_qgis_outputs
 from nacmosaic.solve import TONES, adjust_frames, tone_gains
+from nacmosaic.worklock import WorkLock, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 
@@ -103,19 +105,23 @@ def build_mosaic(inputs: Sequence[str | Path], output: str | Path, config: Build
     t_start = time.perf_counter()
     inputs, output = [Path(p) for p in inputs], Path(output)
     validate(inputs, output, config)
-    if engine is None:
-        with open_engine(config.workers, config.scheduler) as opened:
-            return _build(inputs, output, config, opened, t_start)
-    return _build(inputs, output, config, engine, t_start)
+    # one build per output at a time; what a killed run of it left is removed once locked
+    with WorkLock(output.with_name(output.name + ".work"), output) as lock:
+        remove_stale_temporaries([output, report_path(output), preview_path(output), *qgis_output_paths(output)])
+        if engine is None:
+            with open_engine(config.workers, config.scheduler) as opened:
+                return _build(inputs, output, config, opened, t_start, lock)
+        return _build(inputs, output, config, engine, t_start, lock)
 
 
-def _build(inputs: list[Path], output: Path, config: BuildConfig, engine, t_start: float) -> dict:
-    """The stages of :func:`build_mosaic`, on validated arguments (``t_start``: its start time)."""
-    workdir = output.with_name(output.name + ".work")
+def _build(inputs: list[Path], output: Path, config: BuildConfig, engine, t_start: float, lock: WorkLock) -> dict:
+    """The stages of :func:`build_mosaic`, on validated arguments (``t_start``: its start time),
+    with ``lock`` held on the work folder."""
+    workdir = lock.workdir
 
-    matcher, matcher_name = choose_matcher(config.matcher)
+    matcher, matcher_name, fallback = choose_matcher(config.matcher)
     matcher_spec = MatcherSpec.of(matcher_name, matcher)
-    record = BuildRecord(inputs, output, config, matcher_name)
+    record = BuildRecord(inputs, output, config, matcher_name, matcher_fallback=fallback)
     frames, stats = load_frames(inputs, config.sun_csv)
     if config.index is not None:
         from nacmosaic.index_sun import with_index_sun
@@ -131,19 +137,19 @@ def _build(inputs: list[Path], output: Path, config: BuildConfig, engine, t_star
     if anchor is not None and anchor in record.excluded:
         raise ParameterError("anchor", f"{config.anchor}: that frame overlaps no other frame")
 
-    workdir.mkdir(parents=True, exist_ok=True)
     record.results = register_pairs(record, pairs, matcher_spec, margin_px, PairCache(workdir), engine)
     record.solution = adjust_frames(record.frames, record.results, config.registration.model, anchor,
                                     record.ref_index, record.excluded, config.require_connected, record.grid)
     record.gains = tone_gains(len(record.frames), record.results, config.tone, record.solution.anchors)
     record.mosaic = write_mosaic(frames, stats, record.solution.transforms, record.gains, record.grid, output,
-                                 config.compose, workdir, engine)
+                                 config.compose, lock.scratch("mosaic.tiles", ".tif"), engine)
     write_preview(output, preview_path(output))
     if config.matches_dir:
         record.match_pictures = write_match_pictures(record.frames, record.grid, record.results,
                                                      Path(config.matches_dir))
     report = build_report(record, time.perf_counter() - t_start)
     write_json(report_path(output), report)
+    write_qgis_outputs(record, report)  # <out>.footprints.gpkg and <out>.qgs
     return report
 
 
@@ -152,23 +158,30 @@ def validate(inputs: Sequence[Path], output: Path, config: BuildConfig) -> None:
     config.validate()
     all_inputs = list(inputs) + ([Path(config.reference)] if config.reference else [])
     check_output_path(output, all_inputs, config.overwrite)
-    for side in (report_path(output), preview_path(output)):
-        check_output_path(side, all_inputs, overwrite=True)
+    for side in (report_path(output), preview_path(output), *qgis_output_paths(output)):
+        check_output_path(side, all_inputs, config.overwrite)  # side outputs obey --overwrite too
 
 
 def choose_matcher(name: str | None):
-    """The matcher called ``name``; with no name, the learned ``loftr`` model if its bundled
-    weights are installed, else SIFT with a warning. Returns ``(matcher, name)``."""
+    """The matcher called ``name``; with no name, the learned ``loftr`` model, or SIFT with a
+    warning when no learned model is installed at all. A learned model that is installed but
+    damaged (a graph failing its checksum) is a ModelError, never a silent fallback. Returns
+    ``(matcher, name, fallback)``: ``fallback`` says why SIFT stands in, else None."""
     from nacmosaic.match.base import get_matcher
+    from nacmosaic.match.manifest import BUNDLED_MANIFEST, MODELS_DIR, bundled_manifest_path
 
     if name:
-        return get_matcher(name), name
+        return get_matcher(name), name, None
+    if bundled_manifest_path() is None:
+        fallback = f"no learned model installed ({MODELS_DIR / BUNDLED_MANIFEST} is missing)"
+        log.warning("%s; falling back to %r, which is weak across large sun-azimuth differences",
+                    fallback, FALLBACK_MATCHER)
+        return get_matcher(FALLBACK_MATCHER), FALLBACK_MATCHER, fallback
     try:
-        return get_matcher(DEFAULT_MATCHER), DEFAULT_MATCHER
-    except (NacMosaicError, ImportError, OSError) as err:
-        log.warning("learned matcher %r is not available (%s); falling back to %r, which is weak across "
-                    "large sun-azimuth differences", DEFAULT_MATCHER, err, FALLBACK_MATCHER)
-        return get_matcher(FALLBACK_MATCHER), FALLBACK_MATCHER
+        return get_matcher(DEFAULT_MATCHER), DEFAULT_MATCHER, None
+    except ModelError as err:
+        raise ModelError(f"{err}; the installed learned model is damaged: reinstall nacmosaic, or pass "
+                         f"--matcher {FALLBACK_MATCHER} to build without it") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -257,7 +270,7 @@ def register_pairs(record: BuildRecord, pairs, matcher_spec: MatcherSpec, margin
     """Register every overlapping pair of ``record.frames``, reusing results in ``cache``; the
     pairs not cached run as tasks on ``engine`` and are cached as their results arrive."""
     config, frames, stats, grid = record.config.registration, record.frames, record.stats, record.grid
-    keys = [cache.key(frames[p.i], frames[p.j], p.window, grid, record.matcher_name, config) for p in pairs]
+    keys = [cache.key(frames[p.i], frames[p.j], p.window, grid, matcher_spec, config) for p in pairs]
     results = [cache.load(key, p.i, p.j) for key, p in zip(keys, pairs)]
     todo = [n for n, r in enumerate(results) if r is None]
     for r in results:

@@ -99,6 +99,7 @@ class BuildRecord:
     output: Path
     config: "BuildConfig"
     matcher_name: str
+    matcher_fallback: str | None = None  # why SIFT stands in for the learned matcher, None = it does not
     frames: list[Frame] = field(default_factory=list)
     stats: list[FrameStats] = field(default_factory=list)
     ref_index: int | None = None
@@ -120,7 +121,7 @@ def build_report(record: BuildRecord, seconds: float) -> dict:
         crs=None if record.grid.crs is None else record.grid.crs.to_wkt(),
         grid=dict(transform=list(out_grid.transform)[:6], width=out_grid.width, height=out_grid.height,
                   res_m=out_grid.res, offset_in_working_grid=list(record.mosaic.offset)),
-        matcher=record.matcher_name, model=config.registration.model, blend=config.compose.blend,
+        matcher=record.matcher_name, matcher_fallback=record.matcher_fallback, model=config.registration.model, blend=config.compose.blend,
         tone=config.tone, search_margin_m=config.search_margin_m,
         groups=[[frames[k].name for k in g] for g in solution.groups],
         anchors=[frames[k].name for k in solution.anchors],

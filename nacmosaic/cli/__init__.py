@@ -38,6 +38,7 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
     )
     # GDAL reports every failed open at INFO through rasterio; the one-line error says it better.
     logging.getLogger("rasterio").setLevel(logging.WARNING)
+    logging.getLogger("pyogrio").setLevel(logging.WARNING)  # "Created N records" for each footprint layer
     # Dask logs every worker and connection it opens or closes at INFO; its warnings (a lost worker)
     # stay. Its loggers are set from its config when it is imported (later, and in each worker).
     os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")

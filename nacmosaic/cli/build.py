@@ -74,8 +74,9 @@ def build_cmd(
     )
     report = build_mosaic(frames, output, config)
     n_ok = sum(1 for f in report["frames"] if f["status"] == "registered")
+    fallback = f" (fallback: {report['matcher_fallback']})" if report.get("matcher_fallback") else ""
     typer.echo(f"{output}: {report['grid']['width']} x {report['grid']['height']} px, "
-               f"{n_ok}/{len(report['frames'])} frames registered with {report['matcher']}")
+               f"{n_ok}/{len(report['frames'])} frames registered with {report['matcher']}{fallback}")
 
 
 def register(app: typer.Typer) -> None:
