@@ -94,8 +94,9 @@ class Multiband:
     """Laplacian-pyramid blending (Burt and Adelson) along hard seams chosen by weight: fine
     detail switches sharply at the seam, brightness differences fade over ~2**levels pixels.
     The band-pass sum can ring past every input at a sharp edge (negative I/F beside a bright
-    rim), so each output pixel is clamped to the range of the frames valid there
-    (:func:`clamp_to_inputs`)."""
+    rim), so each output pixel is clamped to the range the frames take within the blend's reach
+    of it (:func:`clamp_to_inputs`, radius ``2**levels`` px): a bound per pixel alone would cut
+    the brightness transition off where a frame's coverage ends and leave a seam there."""
 
     def __init__(self, levels: int = 5) -> None:
         self.levels = int(levels)
@@ -127,20 +128,29 @@ class Multiband:
         if acc is None:
             return np.zeros(shape, np.float32), valid
         bands = [a / np.maximum(n, _MIN_NORM) for a, n in zip(acc, norm)]
-        out = clamp_to_inputs(collapse(bands), values, weights)
+        out = clamp_to_inputs(collapse(bands), values, weights, radius=2 ** levels)
         return np.where(valid, out, 0.0).astype(np.float32), valid
 
 
-def clamp_to_inputs(out: np.ndarray, values: Sequence[np.ndarray], weights: Sequence[np.ndarray]) -> np.ndarray:
-    """``out`` limited, pixel by pixel, to the smallest and largest of the ``values`` whose
-    weight is > 0 there (the frames contributing to that pixel); pixels no frame covers are
-    left as they are."""
+def clamp_to_inputs(out: np.ndarray, values: Sequence[np.ndarray], weights: Sequence[np.ndarray],
+                    radius: int = 0) -> np.ndarray:
+    """``out`` limited, pixel by pixel, to the smallest and largest of the ``values`` that frames
+    with weight > 0 take within ``radius`` pixels (a square window) of it; pixels no frame covers
+    within that reach are left as they are."""
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     lo = np.full(out.shape, np.inf, np.float32)
     hi = np.full(out.shape, -np.inf, np.float32)
     for v, w in zip(values, weights):
         inside = w > 0
-        np.minimum(lo, np.where(inside, v, np.inf), out=lo)
-        np.maximum(hi, np.where(inside, v, -np.inf), out=hi)
+        if not inside.any():
+            continue
+        low = np.where(inside, v, np.inf).astype(np.float32)
+        high = np.where(inside, v, -np.inf).astype(np.float32)
+        if radius > 0:
+            low = cv2.erode(low, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+            high = cv2.dilate(high, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
+        np.minimum(lo, low, out=lo)
+        np.maximum(hi, high, out=hi)
     covered = lo <= hi
     return np.where(covered, np.clip(out, np.where(covered, lo, 0), np.where(covered, hi, 0)), out)
 

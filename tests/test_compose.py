@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import rasterio
 from affine import Affine
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import gaussian_filter, maximum_filter, minimum_filter
 
-from nacmosaic.blend import BLENDERS, collapse, fill_invalid, get_blender, laplacian_pyramid
+from nacmosaic.blend import BLENDERS, Multiband, collapse, fill_invalid, get_blender, laplacian_pyramid
 from nacmosaic.compose import ComposeConfig, Placement, compose, to_dtype, write_cog
 from nacbase.errors import InputError
 from nacmosaic.frames import open_frame
@@ -152,7 +152,10 @@ def test_multiband_stays_within_the_contributing_inputs(tmp_path):
         out = ds.read(1)
     stack = np.full((2, *scene.shape), np.nan, np.float32)
     stack[0, :, :288], stack[1, :, 160:] = left, right
-    lo, hi = np.nanmin(stack, axis=0), np.nanmax(stack, axis=0)
+    # the bound: the inputs' range within the blend's reach (2**levels px) of each pixel
+    reach = 2 * 2 ** Multiband().levels + 1
+    lo = minimum_filter(np.nanmin(np.where(np.isnan(stack), np.inf, stack), axis=0), reach, mode="nearest")
+    hi = maximum_filter(np.nanmax(np.where(np.isnan(stack), -np.inf, stack), axis=0), reach, mode="nearest")
     assert np.isfinite(out).all()
     assert (out >= lo).all() and (out <= hi).all(), (float((out - lo).min()), float((out - hi).max()))
-    assert out.min() >= 0.0
+    assert out.min() >= 0.0  # every input is >= 0: no negative I/F
