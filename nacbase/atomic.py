@@ -7,14 +7,19 @@ existing file is only replaced once the new one is complete.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator, Sequence
 
 from nacbase.errors import OutputError
 
+#: free space (bytes) below which a failed write is taken for a full disk: less than one block
+#: of the mosaic's working file (1024 x 1024 float32, 4 MiB) with its overviews, rounded up
+FULL_DISK_BYTES = 8 * 2**20
 #: what tempfile.mkstemp puts between prefix and suffix (8 characters of this alphabet)
 _RANDOM_PART = r"[a-z0-9_]{8}"
 #: side files a format driver may add to a temporary's name while writing it (GDAL's COG driver
@@ -42,7 +47,25 @@ def check_output_path(
         raise OutputError(f"{out}: already exists (pass --overwrite to replace it)")
     if out.exists() and out.is_dir():
         raise OutputError(f"{out}: is a directory, expected a file path")
+    check_writable(out)
     return out
+
+
+def check_writable(output: str | os.PathLike) -> Path:
+    """Raise :class:`OutputError` unless a file can be created beside ``output``: in its folder,
+    or in the nearest existing folder above it when the folder is still to be made. Probes with an
+    unnamed temporary file (``O_TMPFILE`` where Linux has it), so it also catches read-only mounts,
+    which ``os.access`` misses for root, and leaves nothing behind. Returns that folder."""
+    folder = Path(output).absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise OutputError(f"{output}: cannot write in {folder} ({reason.lower()})") from None
+    return folder
 
 
 @contextlib.contextmanager
@@ -65,11 +88,30 @@ def atomic_output(final_path: str | os.PathLike, suffix: str | None = None) -> I
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, final)
-    except BaseException:
+    except BaseException as err:
         for leftover in [tmp, *_driver_side_files(tmp)]:
             with contextlib.suppress(FileNotFoundError):
                 leftover.unlink()
+        if isinstance(err, OSError) and not isinstance(err, OutputError) and err.errno == errno.ENOSPC:
+            raise write_failure(final, err) from None
         raise
+
+
+def write_failure(path: str | os.PathLike, err: BaseException, what: str = "write") -> OutputError:
+    """The one-line :class:`OutputError` for a failed write of ``path``: "no space left on device
+    writing PATH, N MB free" when the disk is full (``ENOSPC``, or under :data:`FULL_DISK_BYTES`
+    free: GDAL reports a full disk only as a failed write), else ``PATH: cannot WHAT (cause)``,
+    with the cause GDAL chained rather than its "See previous exception" wrapper."""
+    path = Path(path)
+    folder = path.parent if path.parent.exists() else Path(".")
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        free = None
+    if getattr(err, "errno", None) == errno.ENOSPC or (free is not None and free < FULL_DISK_BYTES):
+        return OutputError(f"no space left on device writing {path}, {(free or 0) / 1e6:.1f} MB free")
+    cause = err.__cause__ or err
+    return OutputError(f"{path}: cannot {what} ({str(cause).splitlines()[0] if str(cause) else type(cause).__name__})")
 
 
 def _suffix(final: Path, suffix: str | None) -> str:

@@ -23,7 +23,7 @@ from nacbase.errors import InputError, ModelError, ParameterError, RegistrationE
 from nacbase.progress import track
 from nacmosaic.compose import ComposeConfig, write_mosaic
 from nacmosaic.engine import check_engine_options, open_engine
-from nacmosaic.frames import Frame, FrameStats, frame_stats, open_frame, open_frames
+from nacmosaic.frames import Frame, FrameStats, drop_duplicate_paths, frame_stats, open_frame, open_frames
 from nacmosaic.grid import mosaic_grid
 from nacmosaic.match_pictures import write_match_pictures
 from nacmosaic.matcher_spec import MatcherSpec
@@ -103,7 +103,7 @@ def build_mosaic(inputs: Sequence[str | Path], output: str | Path, config: Build
     one ``config.workers`` / ``config.scheduler`` name, opened and closed here. Every engine
     writes the same bytes."""
     t_start = time.perf_counter()
-    inputs, output = [Path(p) for p in inputs], Path(output)
+    inputs, output = drop_duplicate_paths(inputs), Path(output)  # a frame given twice is used once
     validate(inputs, output, config)
     # one build per output at a time; what a killed run of it left is removed once locked
     with WorkLock(output.with_name(output.name + ".work"), output) as lock:
@@ -288,5 +288,6 @@ def register_pairs(record: BuildRecord, pairs, matcher_spec: MatcherSpec, margin
 
 def _log_pair(frames, r: PairRegistration, note: str = "") -> None:
     level = logging.INFO if r.accepted or r.reason == NO_OVERLAP else logging.WARNING
-    log.log(level, "pair %s - %s: %s (%d matches, %d inliers, RMS %.2f px)%s", frames[r.i].name, frames[r.j].name,
-            "accepted" if r.accepted else f"rejected: {r.reason}", r.matches, r.inliers, r.rms, note)
+    rms = f"RMS {r.rms:.2f} px" if np.isfinite(r.rms) else "no fit"  # never "RMS nan px"
+    log.log(level, "pair %s - %s: %s (%d matches, %d inliers, %s)%s", frames[r.i].name, frames[r.j].name,
+            "accepted" if r.accepted else f"rejected: {r.reason}", r.matches, r.inliers, rms, note)

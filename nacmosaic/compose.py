@@ -22,8 +22,8 @@ import rasterio.shutil
 from rasterio.errors import RasterioError
 from rasterio.windows import Window
 
-from nacbase.atomic import atomic_output
-from nacbase.errors import OutputError, ParameterError
+from nacbase.atomic import atomic_output, write_failure
+from nacbase.errors import ParameterError
 from nacbase.rasters import open_raster
 from nacmosaic.blend import get_blender
 from nacmosaic.engine import SerialEngine
@@ -47,6 +47,11 @@ TIE_BREAK_WEIGHT = 1e-3
 TIE_BREAK_RAMPS = 4
 #: smallest weight of a valid pixel, so a valid pixel always beats an invalid one
 MIN_VALID_WEIGHT = 1e-6
+#: mosaic pixels above which compositing warns first: 2**32 px is about 16 NAC frames (5064 x
+#: 52224 px each) side by side; a larger grid usually means a header claims a size its data does not fill
+LARGE_MOSAIC_PIXELS = 2**32
+#: overviews add at most a third to a raster's pixels (1/4 + 1/16 + ...)
+OVERVIEW_SHARE = 1 / 3
 
 
 @dataclass(frozen=True)
@@ -191,6 +196,7 @@ def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype:
     tile = int(math.ceil(config.tile / align) * align)
     tiles = list(_tiles(grid.width, grid.height, tile))
     jobs = [TileJob(box, halo, _reaching(placements, box, halo), grid, dtype, nodata, config) for box in tiles]
+    warn_if_large(grid, jobs, dtype)
     written = 0
     try:
         with open_raster(dst, "w", **output_profile(grid, dtype, nodata)) as out:
@@ -199,8 +205,27 @@ def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype:
                 written += has_data
                 out.write(block, 1, window=Window(c, r, w, h))
     except RasterioError as err:
-        raise OutputError(f"{dst}: cannot write the mosaic ({err})") from None
+        raise write_failure(dst, err, "write the mosaic") from None
     return {"tiles": len(tiles), "tiles_with_data": written, "tile": tile, "halo": halo}
+
+
+def warn_if_large(grid: MosaicGrid, jobs: Sequence[TileJob], dtype: str) -> bool:
+    """Warn, before compositing, when the mosaic exceeds :data:`LARGE_MOSAIC_PIXELS`: its size in
+    pixels and metres, the tiles some frame's bounding box reaches (the others are written as
+    nodata without reading any frame) and an upper bound of the disk it needs (those tiles
+    uncompressed, with overviews, in the scratch file and the COG). Returns whether it warned."""
+    pixels = grid.width * grid.height
+    if pixels <= LARGE_MOSAIC_PIXELS:
+        return False
+    reached = [j for j in jobs if j.placements]
+    reached_px = sum(j.box[2] * j.box[3] for j in reached)
+    disk = 2 * reached_px * np.dtype(dtype).itemsize * (1 + OVERVIEW_SHARE)
+    log.warning("the mosaic is %d x %d px (%.1f Gpx, %.0f x %.0f km): %d of %d tiles lie inside a frame's "
+                "bounds and will be composed; up to %.1f GB of disk (scratch and COG, before compression). "
+                "If that is more than the frames cover, check their sizes and georeferencing.",
+                grid.width, grid.height, pixels / 1e9, grid.width * grid.res / 1e3, grid.height * grid.res / 1e3,
+                len(reached), len(jobs), disk / 1e9)
+    return True
 
 
 def _reaching(placements: Sequence[Placement], box: tuple[int, int, int, int], halo: int) -> tuple[Placement, ...]:
@@ -267,4 +292,4 @@ def write_cog(src: Path, dst: Path) -> None:
         rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=BLOCK_PX,
                              overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER")
     except RasterioError as err:
-        raise OutputError(f"{dst}: cannot write the COG ({err})") from None
+        raise write_failure(dst, err, "write the COG") from None

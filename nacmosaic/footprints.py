@@ -17,8 +17,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from nacbase.atomic import atomic_output
-from nacbase.errors import OutputError
+from nacbase.atomic import atomic_output, write_failure
 from nacmosaic.frames import Frame
 from nacmosaic.grid import EDGE_POINTS, MosaicGrid, frame_to_grid
 from nacmosaic.iau_crs import crs_wkt_for_output
@@ -111,7 +110,7 @@ def write_footprints(record: "BuildRecord", report: dict, path: Path) -> str | N
                                   layer=layer, driver="GPKG", geometry_type=kind, crs=wkt, append=append,
                                   dataset_options=None if append else {"VERSION": GPKG_VERSION})
         except (OSError, RuntimeError) as err:  # pyogrio's errors are RuntimeErrors
-            raise OutputError(f"{path}: cannot write the footprints ({str(err).splitlines()[0]})") from None
+            raise write_failure(path, err, "write the footprints") from None
     return code
 
 

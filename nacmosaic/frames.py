@@ -148,6 +148,28 @@ def open_frames(paths: Sequence[str | os.PathLike], sun_csv: str | os.PathLike |
     return out
 
 
+def drop_duplicate_paths(paths: Sequence[str | os.PathLike]) -> list[Path]:
+    """``paths`` with every repeat of an earlier file left out, with a warning: the same file
+    after resolving links (``./a.tif`` and ``a.tif``, a symlink), or a hard link to it (same
+    device and inode). A frame given twice would otherwise be matched against itself."""
+    seen: dict[object, Path] = {}
+    kept: list[Path] = []
+    for item in paths:
+        p = Path(item)
+        try:
+            st = p.stat()
+            identity: object = (st.st_dev, st.st_ino)
+        except OSError:  # missing: opening it later says so; compare by resolved path meanwhile
+            identity = p.resolve()
+        if identity in seen:
+            same = "" if str(p) == str(seen[identity]) else f" (the same file as {seen[identity]})"
+            log.warning("%s: given more than once%s; using it once", p, same)
+            continue
+        seen[identity] = p
+        kept.append(p)
+    return kept
+
+
 def _first_line(err: Exception) -> str:
     return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 

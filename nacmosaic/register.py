@@ -76,6 +76,8 @@ class RegistrationConfig:
         check_model(self.model)
         if self.refine_passes < 1:
             raise ParameterError("refine_passes", f"{self.refine_passes}: must be at least 1")
+        if self.min_inliers < 1:  # below 1 every pair would pass, even one with no match at all
+            raise ParameterError("min_inliers", f"{self.min_inliers}: must be at least 1")
 
 
 @dataclass

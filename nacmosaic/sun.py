@@ -55,14 +55,29 @@ class FrameSun:
     reference: str = "grid"
 
 
+#: the columns a --sun CSV must name in its first line (any order; more columns are ignored)
+SUN_CSV_COLUMNS = ("file", "azimuth_deg", "elevation_deg")
+
+
 def read_sun_csv(path: str | os.PathLike) -> dict[str, FrameSun]:
     """Read a sidecar CSV with columns ``file,azimuth_deg,elevation_deg`` (degrees)."""
     p = Path(path)
     try:
         with open(p, newline="") as fh:
-            rows = list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+            header = [name.strip() for name in reader.fieldnames or ()]
     except OSError as err:
         raise ParameterError("sun_csv", f"{p}: cannot read ({err.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ParameterError("sun_csv", f"{p}: not a text CSV ({err})") from None
+    missing = [c for c in SUN_CSV_COLUMNS if c not in header]
+    if missing:  # a header-less file would otherwise take its first row for the header
+        raise ParameterError("sun_csv", f"{p}: header {','.join(header) or '(empty)'} lacks "
+                             f"{','.join(missing)} (expected {','.join(SUN_CSV_COLUMNS)})")
+    if not rows:
+        raise ParameterError("sun_csv", f"{p}: has a header but no rows")
+    rows = [{(k or "").strip(): v for k, v in row.items()} for row in rows]
     table: dict[str, FrameSun] = {}
     for n, row in enumerate(rows, start=2):
         try:

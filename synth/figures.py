@@ -17,6 +17,7 @@ import numpy as np
 
 from nacbase.atomic import check_output_path
 from nacbase.errors import InputError, ParameterError
+from nacbase.memory import check_memory
 from nacbase.progress import track
 from synth.array_files import write_png
 from synth.dem_source import DemSpec, resolve_dem
@@ -26,6 +27,9 @@ from synth.render import PHOTOMETRY, Sun, render_ortho
 CONTACT_AZIMUTHS: tuple[float, ...] = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
 # Smallest contact-sheet tile side, pixels: the caption and sun arrow need that much width.
 MIN_TILE_PX = 32
+#: peak memory of generate_dem per DEM pixel (bytes): its FFT relief holds several complex128
+#: planes at once (measured peak RSS: 68 B/px at 2048 x 2048, 81 at 1024 x 1024)
+DEM_PEAK_BYTES_PER_PIXEL = 64
 
 # Caption strip of a contact-sheet tile (pixels): height, text origin, font scale, and the sun
 # arrow's centre offset from the right edge, centre row and half length.
@@ -54,6 +58,8 @@ def write_procedural_dem(out: str | os.PathLike, shape: tuple[int, int], pixel_s
     out = check_output_path(out, overwrite=overwrite)
     if out.suffix.lower() not in (".tif", ".tiff"):
         raise ParameterError("out", f"{out} must be a GeoTIFF (.tif)")
+    rows, cols = shape
+    check_memory("size", DEM_PEAK_BYTES_PER_PIXEL * rows * cols, f"{cols}x{rows}")
     write_dem(generate_dem(tuple(shape), pixel_size=pixel_size, seed=seed, config=preset), out, overwrite=overwrite)
     return out
 

@@ -118,6 +118,13 @@ def _case(name: str, root: Path, frames: list[Path], monkeypatch) -> tuple[list,
         "bad-anchor": (["--anchor", "zzz.tif"], "--anchor"), "no-refine": (["--refine-passes", "0"], "--refine-passes"),
         "missing-index": (["--index", root / "CUMINDEX.TAB"], "CUMINDEX.TAB"),
         "bad-matcher": (["--matcher", "nope"], "nope"),
+        "negative-min-inliers": (["--min-inliers", "-3"], "--min-inliers -3: must be at least 1"),
+        "sun-csv-wrong-header": (["--sun", _write(root / "sun1.csv", b"name,az,el\nnac_A.tif,10,5\n")],
+                                 "sun1.csv: header name,az,el lacks file,azimuth_deg,elevation_deg"),
+        # without a header its one row would be read as the header, and the table would be empty
+        "sun-csv-no-header": (["--sun", _write(root / "sun2.csv", b"nac_A.tif,10,5\n")], "sun2.csv: header"),
+        "sun-csv-no-rows": (["--sun", _write(root / "sun3.csv", b"file,azimuth_deg,elevation_deg\n")],
+                            "sun3.csv: has a header but no rows"),
     }
     if name in options:
         opts, needle = options[name]
@@ -146,7 +153,8 @@ def _case(name: str, root: Path, frames: list[Path], monkeypatch) -> tuple[list,
 CASES = ["non-raster", "truncated", "empty", "missing", "directory", "all-shadow", "bad-blend", "small-tile",
          "bad-tone", "bad-crs", "bad-anchor", "no-refine", "missing-index", "bad-matcher", "output-is-input-dot",
          "output-is-input-symlink", "output-exists", "report-exists", "preview-exists",
-         "isolated-with-require-connected", "corrupt-bundled-model"]
+         "isolated-with-require-connected", "corrupt-bundled-model", "negative-min-inliers",
+         "sun-csv-wrong-header", "sun-csv-no-header", "sun-csv-no-rows"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,7 +305,193 @@ def test_ctrl_c_mid_build_leaves_no_temporaries(inputs, tmp_path):
     first.send_signal(signal.SIGINT)
     _, stderr = first.communicate(timeout=SUBPROCESS_TIMEOUT_S)
     assert first.returncode != 0 or out.is_file(), stderr  # interrupted, or it had just finished
+    if first.returncode != 0:
+        # 130, or ended by SIGINT itself (-2 here), which a shell also reports as 130: seen under load,
+        # when Python re-raises the signal at exit after the handler has printed its line
+        assert first.returncode in (130, -signal.SIGINT) and "Traceback" not in stderr, (first.returncode, stderr)
+        assert stderr.strip().splitlines()[-1] == "interrupted: run the same command again to resume"
     assert not leftovers(tmp_path), stderr
     # the lock is free again: the same command now completes
     result = runner.invoke(app, ["build", *map(str, inputs), "-o", str(out), "--matcher", "sift", "--overwrite"])
     assert result.exit_code == 0, result.output
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs that cannot be written, commands whose extra is missing, sizes that cannot fit
+
+
+def _mount_tmpfs(folder: Path, options: str) -> bool:
+    """Mount a tmpfs with ``options`` on ``folder``; False where this process may not mount."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(folder)],
+                          capture_output=True, check=False).returncode == 0
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder nothing can be created in: a read-only tmpfs as root (root ignores file modes),
+    else a folder without write permission."""
+    folder = tmp_path / "read_only"
+    mounted = _mount_tmpfs(folder, "ro,size=64k")
+    if not mounted:
+        if os.geteuid() == 0:
+            pytest.skip("running as root without mount: cannot make a folder root may not write in")
+        folder.chmod(0o555)
+    yield folder
+    if mounted:
+        subprocess.run(["umount", str(folder)], check=True)
+    else:
+        folder.chmod(0o755)
+
+
+def _read_only_case(command: str, inputs: list[Path], folder: Path) -> list:
+    a, b = inputs
+    return {
+        "build": ["build", a, b, "--matcher", "sift", "-o", folder / "m.tif"],
+        "build-new-subfolder": ["build", a, b, "--matcher", "sift", "-o", folder / "new" / "m.tif"],
+        "match": ["match", a, b, "--matcher", "sift", "-o", folder / "m.csv"],
+        "synth-dem": ["synth", "dem", "--size", "32", "--out", folder / "dem.tif"],
+        "synth-render": ["synth", "render", a, "--azimuth", "10", "--elevation", "5", "--out", folder / "r.png"],
+    }[command]
+
+
+@pytest.mark.parametrize("command", ["build", "build-new-subfolder", "match", "synth-dem", "synth-render"])
+def test_read_only_output_folder_is_refused_before_any_work(command, inputs, read_only_dir, tmp_path):
+    before = snapshot(tmp_path)
+    t0 = time.perf_counter()
+    result = runner.invoke(app, [str(a) for a in _read_only_case(command, inputs, read_only_dir)])
+    line = assert_one_line_error(result, f"cannot write in {read_only_dir}")
+    assert time.perf_counter() - t0 < 5, "refused only after doing the work"  # matching takes longer
+    assert line.startswith(f"Error: {read_only_dir}")
+    assert snapshot(tmp_path) == before
+
+
+def test_full_disk_is_one_line_naming_the_file_and_leaves_no_scratch(inputs, tmp_path):
+    full = tmp_path / "full"
+    if not _mount_tmpfs(full, "size=256k"):
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount)")
+    try:
+        out = full / "m.tif"
+        result = runner.invoke(app, ["build", *map(str, inputs), "--matcher", "sift", "-o", str(out)])
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+        # GDAL's own lines ("_tiffWriteProc: No space left on device.") may come before the error line
+        # the mosaic or a side output, whichever filled the disk; what was written is complete
+        assert lines[-1].startswith(f"Error: no space left on device writing {full / 'm.'}"), lines
+        assert lines[-1].endswith("MB free")
+        assert not leftovers(full)
+    finally:
+        subprocess.run(["umount", str(full)], check=True)
+
+
+#: runs the CLI with torch, kornia and onnx unimportable, as on a plain (not [train]) install
+_WITHOUT_TRAINING = """
+import sys
+class Blocker:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "kornia", "onnx"):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, Blocker())
+for name in [m for m in sys.modules if m.split(".")[0] in ("torch", "kornia", "onnx")]:
+    del sys.modules[name]
+from nacmosaic.cli import main
+sys.argv[0] = "nacmosaic"
+main()
+"""
+
+
+@pytest.mark.parametrize("command", ["export", "train-synth", "eval"])
+def test_training_commands_without_torch_say_which_extra_to_install(command, tmp_path):
+    args = {"export": ["export", tmp_path / "run.pt", "-o", tmp_path / "model"],
+            "train-synth": ["train-synth", "--out", tmp_path / "run", "--steps", "1"],
+            "eval": ["eval", "--data", tmp_path / "set", "-o", tmp_path / "report"]}[command]
+    proc = subprocess.run([sys.executable, "-c", _WITHOUT_TRAINING, *map(str, args)], capture_output=True,
+                          text=True, timeout=SUBPROCESS_TIMEOUT_S, check=False)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines == [("Error: this command needs the training extra: pip install -e '.[train]' "
+                      "(torch is not installed)")], lines
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_synth_dem_too_large_for_memory_is_refused_up_front(tmp_path):
+    t0 = time.perf_counter()
+    result = runner.invoke(app, ["synth", "dem", "--size", "200000", "--out", str(tmp_path / "dem.tif")])
+    line = assert_one_line_error(result, "--size 200000x200000: needs about")
+    assert "bytes" in line and "available" in line
+    assert time.perf_counter() - t0 < 2 and list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# A mosaic written with frames left out exits 3, naming them, so that a pipeline notices
+
+
+@pytest.mark.parametrize("case", ["overlaps-nothing", "pair-rejected"])
+def test_build_with_unregistered_frames_writes_the_mosaic_and_exits_3(case, inputs, tmp_path):
+    out = tmp_path / "m.tif"
+    if case == "overlaps-nothing":
+        frames, opts, named = [*inputs, _far_copy(inputs[1], tmp_path / "far.tif")], [], ["far.tif"]
+    else:  # the one pair falls short of the inliers asked for: neither frame is registered
+        frames, opts, named = inputs, ["--min-inliers", "100000"], [p.name for p in inputs]
+    result = runner.invoke(app, ["build", *map(str, frames), "--matcher", "sift", *opts, "-o", str(out)])
+    assert result.exit_code == 3, result.output
+    assert "Traceback" not in result.output
+    last = result.stderr.strip().splitlines()[-1]
+    assert last == (f"{out}: written, but {len(named)} of {len(frames)} frames were not registered: "
+                    f"{', '.join(named)} (exit 3)")
+    assert _valid_mosaic(out) > 0 and (tmp_path / "m.report.json").is_file() and not leftovers(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Smaller ones: where logs go, a frame given twice, no "RMS nan px"
+
+
+def test_logs_go_to_stderr_whole_and_stdout_holds_only_the_result(inputs, tmp_path):
+    out = tmp_path / "m.tif"
+    result = runner.invoke(app, ["build", *map(str, inputs), "--matcher", "sift", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip().splitlines() == [f"{out}: {result.stdout.split(': ', 1)[1].strip()}"]
+    assert "frames registered" in result.stdout and "pair " not in result.stdout
+    pair_lines = [line for line in result.stderr.splitlines() if "pair nac_A.tif - nac_B.tif" in line]
+    # one whole line per message off a terminal: "RMS 0.55 px" is never split over two
+    assert len(pair_lines) == 1 and pair_lines[0].startswith("INFO") and pair_lines[0].endswith(" px)")
+
+
+def test_a_frame_given_twice_is_used_once_with_a_warning(inputs, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "m.tif"
+    again = f"./{inputs[0].name}"  # the same file under another spelling
+    result = runner.invoke(app, ["build", *map(str, inputs), again, "--matcher", "sift", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "2/2 frames registered" in result.stdout
+    assert f"{Path(again)}: given more than once (the same file as {inputs[0]}); using it once" in result.stderr
+    report = json.loads((tmp_path / "m.report.json").read_text())
+    assert [f["name"] for f in report["frames"]] == list(PAIR) and len(report["pairs"]) == 1
+
+
+def test_a_pair_without_a_fit_is_logged_without_rms_nan(caplog):
+    from nacmosaic.build import _log_pair
+    from nacmosaic.register import PairRegistration
+
+    frames = [type("F", (), {"name": name})() for name in PAIR]
+    with caplog.at_level("INFO"):
+        _log_pair(frames, PairRegistration(0, 1, False, "no matches"))  # rms: NaN, as register_pair leaves it
+    assert "nan" not in caplog.text.lower() and "(0 matches, 0 inliers, no fit)" in caplog.text
+
+
+def test_a_mosaic_over_the_size_threshold_is_announced_before_compositing(inputs, tmp_path, monkeypatch):
+    from nacmosaic import compose
+
+    monkeypatch.setattr(compose, "LARGE_MOSAIC_PIXELS", 1000)  # the two small frames count as large
+    out = tmp_path / "m.tif"
+    result = runner.invoke(app, ["build", *map(str, inputs), "--matcher", "sift", "--tile", "128", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    with rasterio.open(out) as ds:
+        size = f"the mosaic is {ds.width} x {ds.height} px"
+    report = json.loads((tmp_path / "m.report.json").read_text())
+    warning = next(line for line in result.stderr.splitlines() if "the mosaic is" in line)
+    assert warning.startswith("WARNING") and size in warning
+    assert f"of {report['compose']['tiles']} tiles lie inside a frame's bounds" in warning
+    assert "GB of disk" in warning

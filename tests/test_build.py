@@ -431,7 +431,8 @@ def test_frame_overlapping_nothing_is_excluded_with_a_warning(scene, tmp_path):
     far = _far_copy(_three(scene)[2], tmp_path / "far.tif")
     out = tmp_path / "m.tif"
     result = _invoke(["build", *_three(scene)[:2], far, "-o", out, "--matcher", "sift", "--blend", "feather"])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 3, result.output  # the mosaic is written, without every frame in it
+    assert result.stderr.strip().splitlines()[-1].endswith("not registered: far.tif (exit 3)")
     assert "far.tif: overlaps no other frame" in " ".join(result.output.split())
     report = json.loads((tmp_path / "m.report.json").read_text())
     assert report["excluded"] == ["far.tif"]

@@ -68,7 +68,7 @@ def test_sun_sidecar_csv(tmp_path):
         read_sun_csv(bad)
     worse = tmp_path / "worse.csv"
     worse.write_text("name,az\nb.tif,45\n")
-    with pytest.raises(InputError, match="worse.csv: line 2"):
+    with pytest.raises(InputError, match="worse.csv: header name,az lacks file,azimuth_deg,elevation_deg"):
         read_sun_csv(worse)
 
 

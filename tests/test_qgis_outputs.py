@@ -57,7 +57,7 @@ def built(tmp_path_factory):
     far = _far_copy(root / "frames" / "nac_D.tif", root / "frames" / "far.tif")
     out = root / "out" / "m.tif"
     result = runner.invoke(app, ["build", *map(str, frames), str(far), "-o", str(out), "--matcher", "sift"])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 3, result.output  # written, with far.tif left out (unregistered)
     report = json.loads((root / "out" / "m.report.json").read_text())
     return root, out, report
 

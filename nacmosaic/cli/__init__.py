@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 
 import typer
 
@@ -28,12 +29,10 @@ app = typer.Typer(
 @app.callback()
 def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages.")) -> None:
     """nacmosaic: synthetic training data, a learned cross-illumination matcher, and mosaics."""
-    from rich.logging import RichHandler
-
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(message)s",
-        handlers=[RichHandler(console=None, show_path=False, show_time=False)],
+        handlers=[_log_handler()],
         force=True,
     )
     # GDAL reports every failed open at INFO through rasterio; the one-line error says it better.
@@ -42,6 +41,21 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
     # Dask logs every worker and connection it opens or closes at INFO; its warnings (a lost worker)
     # stay. Its loggers are set from its config when it is imported (later, and in each worker).
     os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+
+
+def _log_handler() -> logging.Handler:
+    """Logs go to stderr, so stdout holds only a command's result. On a terminal they are Rich's
+    (levels in colour, wrapped to its width); elsewhere (a file, a pipe, a test) one plain
+    ``LEVEL message`` line per record, never wrapped, so that grep finds a whole message."""
+    stream = sys.stderr
+    if stream is not None and stream.isatty():
+        from rich.console import Console
+        from rich.logging import RichHandler
+
+        return RichHandler(console=Console(stderr=True), show_path=False, show_time=False)
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(logging.Formatter("%(levelname)-8s %(message)s"))
+    return handler
 
 
 def _register_commands() -> None:

@@ -11,6 +11,10 @@ from nacmosaic.match.options import LoftrOptions
 
 #: build's dense retry recipe, quoted in the --dense-retry help
 _DENSE = LoftrOptions().dense_variant()
+#: exit code of a build that wrote its mosaic with some frames unregistered: a pipeline notices
+EXIT_UNREGISTERED = 3
+#: exit code after Ctrl-C (128 + SIGINT, what a shell reports for a process SIGINT ended)
+EXIT_INTERRUPTED = 130
 
 
 def build_cmd(
@@ -53,7 +57,13 @@ def build_cmd(
                                             "worker must see the frames at the same paths)."),
 ) -> None:
     """Register frames across sun angles and write a seamless georeferenced mosaic (COG), with
-    <out>.report.json and <out>.preview.png beside it."""
+    <out>.report.json and <out>.preview.png beside it.
+
+    Exit codes:
+    0 = every frame registered;
+    1 = an error, said in one line;
+    3 = mosaic written, but some frames not registered (named in the last line);
+    130 = interrupted (run the same command again to resume)."""
     from dataclasses import replace
 
     from nacmosaic.build import BuildConfig, build_mosaic
@@ -72,11 +82,28 @@ def build_cmd(
                              dense_retry=dense_retry),
         compose=replace(ComposeConfig(), blend=blend, tile=tile),
     )
-    report = build_mosaic(frames, output, config)
+    try:
+        report = build_mosaic(frames, output, config)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: run the same command again to resume", err=True)
+        raise typer.Exit(EXIT_INTERRUPTED) from None
     n_ok = sum(1 for f in report["frames"] if f["status"] == "registered")
     fallback = f" (fallback: {report['matcher_fallback']})" if report.get("matcher_fallback") else ""
     typer.echo(f"{output}: {report['grid']['width']} x {report['grid']['height']} px, "
                f"{n_ok}/{len(report['frames'])} frames registered with {report['matcher']}{fallback}")
+    missing = unregistered_frames(report)
+    if missing:
+        typer.echo(f"{output}: written, but {len(missing)} of {len(report['frames'])} frames were not "
+                   f"registered: {', '.join(missing)} (exit {EXIT_UNREGISTERED})", err=True)
+        raise typer.Exit(EXIT_UNREGISTERED)
+
+
+def unregistered_frames(report: dict) -> list[str]:
+    """The names of the report's frames that no accepted pair ties to another frame (excluded
+    for overlapping nothing, or left unregistered); none for a one-frame build, which has
+    nothing to register against."""
+    rows = report["frames"]
+    return [] if len(rows) < 2 else [f["name"] for f in rows if f["status"] != "registered"]
 
 
 def register(app: typer.Typer) -> None:

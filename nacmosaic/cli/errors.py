@@ -9,6 +9,18 @@ from typer.core import TyperGroup
 
 from nacbase.errors import NacMosaicError, ParameterError
 
+#: the packages of the ``train`` extra (pyproject.toml): a command that fails to import one of them
+#: needs that extra, which a plain install leaves out
+TRAINING_PACKAGES = ("torch", "kornia", "onnx", "matplotlib")
+#: how to get them, in the words the README uses
+TRAINING_EXTRA_HINT = "pip install -e '.[train]'"
+
+
+def missing_training_package(err: ImportError) -> str | None:
+    """The top-level name of the training package whose absence raised ``err``, else None."""
+    root = (err.name or "").split(".")[0]
+    return root if root in TRAINING_PACKAGES else None
+
 
 def flag_for(command: click.Command | None, parameter: str) -> str | None:
     """The option of ``command`` that sets the library parameter ``parameter`` (its longest
@@ -42,4 +54,11 @@ class OneLineErrors(TyperGroup):
             # typer vendors its own click, so a click.ClickException would not be caught by it:
             # print the one-line message ourselves and exit non-zero.
             typer.echo(f"Error: {message}", err=True)
+            raise typer.Exit(1) from None
+        except ImportError as err:
+            package = missing_training_package(err)
+            if package is None:
+                raise
+            typer.echo(f"Error: this command needs the training extra: {TRAINING_EXTRA_HINT} "
+                       f"({package} is not installed)", err=True)
             raise typer.Exit(1) from None
