@@ -177,6 +177,52 @@ def contact_sheet_cmd(
     typer.echo(f"wrote {out}")
 
 
+# Summed NAC mode: 2 x 2 summing halves the samples and lines and doubles the pixel size.
+_SUMMED_WIDTH, _SUMMED_LINES, _SUMMED_PIXEL_M = 2532, 26112, 1.0
+# Full-resolution NAC pixel size, metres.
+_FULL_PIXEL_M = 0.5
+
+
+@synth_app.command("strip")
+def strip_cmd(
+    out: Path = typer.Option(..., "--out", help="Output strip GeoTIFF (.tif); truth .json/.npy beside it."),
+    width: Optional[int] = typer.Option(None, "--width", help="Samples per line (default 5064)."),
+    lines: Optional[int] = typer.Option(None, "--lines", help="Lines (default 52224)."),
+    summed: bool = typer.Option(False, "--summed", help="Summed mode: 2532 x 26112 at 1 m/px."),
+    bits: int = typer.Option(12, "--bits", help="8 or 12 bits per pixel."),
+    sun_azimuth_deg: float = typer.Option(0.0, "--azimuth", help="Sun azimuth, deg clockwise from north (up)."),
+    sun_elevation_deg: float = typer.Option(3.0, "--elevation", help="Sun elevation above the horizon, deg."),
+    offset_x_m: float = typer.Option(0.0, "--offset-x-m", help="Nominal top-left corner, map x metres."),
+    offset_y_m: float = typer.Option(0.0, "--offset-y-m", help="Nominal top-left corner, metres south of the origin."),
+    dem_seed: int = typer.Option(0, "--dem-seed", help="DEM seed (strips of one set share it)."),
+    preset: str = typer.Option("nac", "--preset", help="Terrain preset: highlands, mare, nac."),
+    seed: int = typer.Option(0, "--seed", help="Pointing-error and noise seed."),
+    drift_px: float = typer.Option(30.0, "--drift-px", help="Largest along-track drift, pixels."),
+    jitter_px: float = typer.Option(1.0, "--jitter-px", help="RMS jitter, pixels."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+) -> None:
+    """A NAC-like pushbroom strip with drift and jitter, rendered block by block, with its truth."""
+    from synth.pointing import PointingErrorConfig
+    from synth.strip import NAC_MAX_LINES, NAC_WIDTH, StripConfig, write_strip
+
+    if summed and (width is not None or lines is not None):
+        raise InputError("--summed and --width/--lines are exclusive: summed strips are 2532 x 26112")
+    if summed:
+        size = dict(width=_SUMMED_WIDTH, lines=_SUMMED_LINES, pixel_size=_SUMMED_PIXEL_M)
+    else:
+        size = dict(width=NAC_WIDTH if width is None else width,
+                    lines=NAC_MAX_LINES if lines is None else lines, pixel_size=_FULL_PIXEL_M)
+    with _worded_as({"seed": "--seed"}):
+        error = PointingErrorConfig(drift_px=drift_px, jitter_px=jitter_px, seed=seed)
+        config = StripConfig(**size, bits=bits, sun_azimuth_deg=sun_azimuth_deg,
+                             sun_elevation_deg=sun_elevation_deg, offset_x_m=offset_x_m,
+                             offset_y_m=offset_y_m, dem_seed=dem_seed, preset=preset, error=error)
+    truth = write_strip(out, config, overwrite=overwrite)
+    e = truth["error"]
+    typer.echo(f"wrote {out} ({config.width} x {config.lines}, {config.bits}-bit; drift peak "
+               f"{e['drift_peak_px']:.1f} px, jitter RMS {e['jitter_rms_px']:.2f} px)")
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``synth`` sub-app to the root app."""
     app.add_typer(synth_app, name="synth")
