@@ -185,10 +185,22 @@ def _blur_profile(out: np.ndarray, r: np.ndarray, deg: float, config: DemConfig,
     return out * (t * t * (3.0 - 2.0 * t))
 
 
-def _inherit_weight(r: np.ndarray) -> np.ndarray:
+def inherit_weight(r: np.ndarray) -> np.ndarray:
     """How much of the pre-impact relief a crater erases (1 inside the cavity, 0 beyond the rim
     flank), as a function of distance in rim radii."""
     return np.clip((_ERASE_OUTER - r) / _ERASE_RAMP, 0.0, 1.0)
+
+
+def crater_window(shape: tuple[int, int], x: float, y: float, reach: float) -> tuple[int, int, int, int] | None:
+    """Rows ``r0:r1`` and columns ``c0:c1`` of a grid of ``shape`` (rows, cols) within ``reach`` px of
+    the crater centre ``(x, y)`` (pixel-centre coordinates), clipped to the grid; None when the
+    crater's reach misses the grid."""
+    h, w = shape
+    r0, r1 = max(0, int(math.floor(y - reach))), min(h, int(math.ceil(y + reach)) + 1)
+    c0, c1 = max(0, int(math.floor(x - reach))), min(w, int(math.ceil(x + reach)) + 1)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    return r0, r1, c0, c1
 
 
 def stamp_crater(heights: np.ndarray, x: float, y: float, diameter_m: float, pixel_size: float,
@@ -205,18 +217,16 @@ def stamp_crater(heights: np.ndarray, x: float, y: float, diameter_m: float, pix
         raise InputError(f"stamp_crater: diameter_m and pixel_size must be > 0, got {diameter_m}, {pixel_size}")
     radius_px = 0.5 * diameter_m / pixel_size
     r_grid, dh = crater_profile(diameter_m, degradation, cfg, radius_px)
-    reach = cfg.ejecta_extent * radius_px
-    h, w = heights.shape
-    r0, r1 = max(0, int(math.floor(y - reach))), min(h, int(math.ceil(y + reach)) + 1)
-    c0, c1 = max(0, int(math.floor(x - reach))), min(w, int(math.ceil(x + reach)) + 1)
-    if r0 >= r1 or c0 >= c1:
+    window = crater_window(heights.shape, x, y, cfg.ejecta_extent * radius_px)
+    if window is None:
         return
+    r0, r1, c0, c1 = window
     win = heights[r0:r1, c0:c1]
     dy = (np.arange(r0, r1, dtype=np.float32) - np.float32(y))[:, None]
     dx = (np.arange(c0, c1, dtype=np.float32) - np.float32(x))[None, :]
     rr = np.sqrt(dx * dx + dy * dy) / np.float32(radius_px)
     ref = _reference_surface(win, rr, dx, dy)
-    wgt = _inherit_weight(rr)
+    wgt = inherit_weight(rr)
     prof = np.interp(rr, r_grid, dh, right=0.0)
     win += (wgt * (ref - win) + prof).astype(np.float32)
 
@@ -397,5 +407,5 @@ def _stamp_chunk(heights: np.ndarray, craters: Craters, sel: np.ndarray, rad: np
     prof = tab[lv_idx, i0] * (1 - frac) + tab[lv_idx, i0 + 1] * frac
     prof = np.where(rr < cfg.ejecta_extent, prof, 0.0)
     prof *= craters.diameter[sel].astype(np.float32)[:, None, None]
-    delta = _inherit_weight(rr) * (ref.astype(np.float32)[:, None, None] - cur) + prof
+    delta = inherit_weight(rr) * (ref.astype(np.float32)[:, None, None] - cur) + prof
     np.add.at(flat, lin[inb], delta[inb].astype(np.float32))

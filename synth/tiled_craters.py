@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from synth.craters import _inherit_weight, crater_profile, cumulative_density
+from synth.craters import crater_profile, crater_window, cumulative_density, inherit_weight
 
 # Pre-impact level: mean relief within this many rim radii of the centre.
 _REFERENCE_RADIUS = 1.6
@@ -191,7 +191,7 @@ def _surface_at(dem, px: np.ndarray, py: np.ndarray, d_above: float) -> np.ndarr
         c0, gx, gy = _reference_plane(dem, float(x[i]), float(y[i]), float(d[i]), float(deg[i]))
         r_grid, dh = _profile(float(d[i]), float(deg[i]), cfg, radius_px)
         prof = np.interp(rr, r_grid, dh, right=0.0)
-        h = h + _inherit_weight(rr) * (c0 + gx * ddx + gy * ddy - h) + prof
+        h = h + inherit_weight(rr) * (c0 + gx * ddx + gy * ddy - h) + prof
     return h
 
 
@@ -252,19 +252,17 @@ def _stamp_one(heights: np.ndarray, x: float, y: float, d: float, deg: float, pl
     cfg = dem.config
     radius_px = 0.5 * d / dem.pixel_size
     r_grid, dh = _profile(float(d), float(deg), cfg, float(radius_px))
-    reach = cfg.ejecta_extent * radius_px
-    h, w = heights.shape
-    r0, r1 = max(0, int(math.floor(y - reach))), min(h, int(math.ceil(y + reach)) + 1)
-    c0, c1 = max(0, int(math.floor(x - reach))), min(w, int(math.ceil(x + reach)) + 1)
-    if r0 >= r1 or c0 >= c1:
+    window = crater_window(heights.shape, x, y, cfg.ejecta_extent * radius_px)
+    if window is None:
         return
+    r0, r1, c0, c1 = window
     win = heights[r0:r1, c0:c1]
     dy = (np.arange(r0, r1) - y)[:, None]
     dx = (np.arange(c0, c1) - x)[None, :]
     rr = np.sqrt(dx * dx + dy * dy) / radius_px
     prof = np.interp(rr, r_grid, dh, right=0.0)
     ref = plane[0] + plane[1] * dx + plane[2] * dy
-    win += (_inherit_weight(rr) * (ref - win) + prof).astype(np.float32)
+    win += (inherit_weight(rr) * (ref - win) + prof).astype(np.float32)
 
 
 def _stamp_bulk(src: np.ndarray, dst: np.ndarray, idx: np.ndarray, local, d, deg, ref, dem) -> None:
@@ -318,5 +316,5 @@ def _chunk_delta(heights, sel, rad, tab, off, r_grid, local, d, ref, cfg):
     prof = np.where(rr < cfg.ejecta_extent, prof, 0.0) * d[sel][:, None, None]
     plane = ref[sel][:, :, None, None]
     level = plane[:, 0] + plane[:, 1] * (cols - cx[:, None, None]) + plane[:, 2] * (rows - cy[:, None, None])
-    delta = _inherit_weight(rr) * (level - cur) + prof
+    delta = inherit_weight(rr) * (level - cur) + prof
     return lin[inb], delta[inb].astype(np.float32)
