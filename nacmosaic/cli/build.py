@@ -66,7 +66,7 @@ def build_cmd(
     130 = interrupted (run the same command again to resume)."""
     from dataclasses import replace
 
-    from nacmosaic.build import BuildConfig, build_mosaic
+    from nacmosaic.build import BuildConfig
     from nacmosaic.compose import ComposeConfig
     from nacmosaic.register import RegistrationConfig
 
@@ -75,13 +75,20 @@ def build_cmd(
     config = BuildConfig(
         crs=crs, res=res, search_margin_m=search_margin_m, matcher=matcher, anchor=anchor, reference=reference,
         require_connected=require_connected, tone=tone, sun_csv=sun_csv, index=index, index_label=index_label,
-        matches_dir=matches_dir,
-        overwrite=overwrite, workers=workers, scheduler=scheduler,
+        matches_dir=matches_dir, overwrite=overwrite, workers=workers, scheduler=scheduler,
         registration=replace(RegistrationConfig(), model=model, working_size=working_size,
                              min_inliers=min_inliers, refine_passes=refine_passes,
                              dense_retry=dense_retry),
         compose=replace(ComposeConfig(), blend=blend, tile=tile),
     )
+    _run(frames, output, config)
+
+
+def _run(frames: List[Path], output: Path, config) -> None:
+    """Run the build, print its result line, and exit 3 (frames left unregistered) or 130
+    (interrupted) where the help says so."""
+    from nacmosaic.build import build_mosaic
+
     try:
         report = build_mosaic(frames, output, config)
     except KeyboardInterrupt:
