@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from nacbase.errors import OutputError
+from nacbase.errors import OutputError, first_line
 
 #: free space (bytes) below which a failed write is taken for a full disk: less than one block
 #: of the mosaic's working file (1024 x 1024 float32, 4 MiB) with its overviews, rounded up
@@ -111,7 +111,7 @@ def write_failure(path: str | os.PathLike, err: BaseException, what: str = "writ
     if getattr(err, "errno", None) == errno.ENOSPC or (free is not None and free < FULL_DISK_BYTES):
         return OutputError(f"no space left on device writing {path}, {(free or 0) / 1e6:.1f} MB free")
     cause = err.__cause__ or err
-    return OutputError(f"{path}: cannot {what} ({str(cause).splitlines()[0] if str(cause) else type(cause).__name__})")
+    return OutputError(f"{path}: cannot {what} ({first_line(cause)})")
 
 
 def _suffix(final: Path, suffix: str | None) -> str:

@@ -9,6 +9,14 @@ Subclasses also inherit the builtin they resemble, so callers may catch ``ValueE
 from __future__ import annotations
 
 
+def first_line(err: BaseException, limit: int | None = None) -> str:
+    """The first line of ``err``'s message (at most ``limit`` characters), or its type name when
+    it has none: how a library's multi-line error is quoted inside a one-line message."""
+    text = str(err).strip()
+    line = text.splitlines()[0] if text else type(err).__name__
+    return line if limit is None else line[:limit]
+
+
 class NacMosaicError(Exception):
     """Root of all nacmosaic errors. ``str(err)`` is a complete one-line message."""
 

@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from nacbase.atomic import check_output_path
-from nacbase.errors import InputError, ModelError, ParameterError, RegistrationError
+from nacbase.errors import InputError, ModelError, ParameterError, RegistrationError, first_line
 from nacbase.progress import track
 from nacmosaic.compose import ComposeConfig, write_mosaic
 from nacmosaic.engine import check_engine_options, open_engine
@@ -213,7 +213,7 @@ def parse_crs(crs: str | None):
     try:
         return CRS.from_wkt(PCRS.from_user_input(crs).to_wkt())
     except (CRSError, Exception) as err:  # rasterio raises CRSError subclasses of its own
-        raise ParameterError("crs", f"{crs!r}: not a CRS PROJ knows ({str(err).splitlines()[0][:120]})") from None
+        raise ParameterError("crs", f"{crs!r}: not a CRS PROJ knows ({first_line(err, 120)})") from None
 
 
 def with_reference(frames: list[Frame], stats: list[FrameStats], reference: Path | None):

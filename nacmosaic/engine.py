@@ -37,7 +37,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
 
-from nacbase.errors import NacMosaicError, ParameterError
+from nacbase.errors import NacMosaicError, ParameterError, first_line
 from nacbase.progress import track
 
 log = logging.getLogger(__name__)
@@ -130,7 +130,7 @@ class DaskEngine:
         try:
             client = Client(address, timeout=CONNECT_TIMEOUT_S)
         except (OSError, ValueError, TypeError) as err:  # refused, timed out, or not an address
-            reason = str(err).splitlines()[0][:160] if str(err) else type(err).__name__
+            reason = first_line(err, 160)
             raise ParameterError("scheduler", f"{address}: no Dask scheduler answered within "
                                  f"{CONNECT_TIMEOUT_S:g} s ({reason})") from None
         engine = cls(client)

@@ -24,7 +24,7 @@ from rasterio.enums import Resampling
 from rasterio.errors import RasterioError, RasterioIOError
 from rasterio.windows import Window
 
-from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError
+from nacbase.errors import InputError, RasterReadError, UnsupportedFormatError, first_line
 from nacbase.geo import map_to_pixel_centre
 from nacbase.rasters import open_raster
 from nacmosaic.products import Product, describe_product
@@ -117,9 +117,9 @@ def open_frame(path: str | os.PathLike, sun_table: Mapping[str, FrameSun] | None
             frame = Frame(p, crs if georef else None, transform, ds.width, ds.height,
                           ds.dtypes[0], None if nodata is None else float(nodata), sun, georef, product)
     except RasterioIOError as err:
-        raise UnsupportedFormatError(f"{p}: not a raster GDAL can read ({_first_line(err)})") from None
+        raise UnsupportedFormatError(f"{p}: not a raster GDAL can read ({first_line(err)})") from None
     except (RasterioError, CPLE_BaseError) as err:  # GDAL errors rasterio passes through unwrapped
-        raise RasterReadError(f"{p}: {_first_line(err)}") from None
+        raise RasterReadError(f"{p}: {first_line(err)}") from None
     for warning in product.warnings:
         log.warning("%s", warning)
     if sun_table:
@@ -168,10 +168,6 @@ def drop_duplicate_paths(paths: Sequence[str | os.PathLike]) -> list[Path]:
         seen[identity] = p
         kept.append(p)
     return kept
-
-
-def _first_line(err: Exception) -> str:
-    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,7 +248,7 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
             data, mask = read_pixels(ds, _pixels(frame), frame.width, Window(x0, y0, win_w, win_h),
                                      (out_h, out_w) if dec > 1 else None)
     except RasterioError as err:
-        raise RasterReadError(f"{frame.path}: read failed ({_first_line(err)})") from None
+        raise RasterReadError(f"{frame.path}: read failed ({first_line(err)})") from None
     # Pixel centres of the (possibly decimated) window buffer.
     map_x = ((np.where(finite, src_x, _OUTSIDE) - x0 + 0.5) / sx - 0.5).astype(np.float32)
     map_y = ((np.where(finite, src_y, _OUTSIDE) - y0 + 0.5) / sy - 0.5).astype(np.float32)
@@ -308,7 +304,7 @@ def frame_stats(frame: Frame, max_side: int = STATS_MAX_SIDE) -> FrameStats:
             data, mask = read_pixels(ds, _pixels(frame), frame.width, Window(0, 0, frame.width, frame.height),
                                      (out_h, out_w), Resampling.nearest)
     except RasterioError as err:
-        raise RasterReadError(f"{frame.path}: read failed ({_first_line(err)})") from None
+        raise RasterReadError(f"{frame.path}: read failed ({first_line(err)})") from None
     data = data.astype(np.float64)
     if not mask.any():
         return FrameStats(0.0, 0.0, 0.0, 0.0, 0.0)

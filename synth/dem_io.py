@@ -17,7 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from nacbase.atomic import atomic_output, check_output_path
-from nacbase.errors import InputError, OutputError, RasterReadError, UnsupportedFormatError
+from nacbase.errors import InputError, OutputError, RasterReadError, UnsupportedFormatError, first_line
 from synth.dem import Dem
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,7 @@ def _open(path: str):
     except RasterioIOError as exc:
         raise UnsupportedFormatError(
             f"{path}: not a raster format GDAL reads (GeoTIFF, PDS3 .IMG/.LBL, ISIS3 .cub): "
-            f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+            f"{first_line(exc)}") from None
 
 
 def _wkt2(crs) -> str:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nacbase.atomic import atomic_output, check_output_path
-from nacbase.errors import InputError, ParameterError, RasterReadError, UnsupportedFormatError
+from nacbase.errors import InputError, ParameterError, RasterReadError, UnsupportedFormatError, first_line
 from nacbase.rasters import open_raster
 from nacmosaic.match.base import Matcher, Matches, get_matcher
 from nacmosaic.match.coherence import CoherentMatcher
@@ -86,7 +86,7 @@ def read_raster(path: str | os.PathLike, band: int | None = None, max_size: int 
     except RasterioIOError as err:
         if "not recognized as" in str(err) or "not a supported file format" in str(err):
             raise UnsupportedFormatError(f"{p}: not a raster format rasterio/GDAL reads") from None
-        raise RasterReadError(f"{p}: cannot read raster ({str(err).splitlines()[0]})") from None
+        raise RasterReadError(f"{p}: cannot read raster ({first_line(err)})") from None
     valid = ~np.ma.getmaskarray(data).any(axis=0)
     values = np.ma.getdata(data)
     if len(bands) == 3:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nacbase.errors import ModelError
+from nacbase.errors import ModelError, first_line
 from nacmosaic.match.base import register_matcher
 from nacmosaic.match.dual_softmax import CoarseFeatures
 from nacmosaic.match.loftr import LoftrPipeline
@@ -79,7 +79,7 @@ class LoftrOnnxMatcher(LoftrPipeline):
         try:
             return ort.InferenceSession(str(path), providers=providers)
         except Exception as err:  # onnxruntime raises its own untyped errors for bad protobufs
-            raise ModelError(f"{path}: not a loadable ONNX graph ({str(err).splitlines()[0][:160]})") from None
+            raise ModelError(f"{path}: not a loadable ONNX graph ({first_line(err, 160)})") from None
 
     def _run_coarse(self, t0, t1):
         outs = self._coarse.run(None, {self._coarse_in[0]: t0, self._coarse_in[1]: t1})
