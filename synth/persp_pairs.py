@@ -60,9 +60,10 @@ _COVIS_STEP_PX = 8
 # Smallest camera image side, pixels: one co-visibility step, below which the co-visibility
 # estimate rests on a single pixel.
 _MIN_IMAGE_SIDE_PX = 8
-# Tag of the frames' noise streams, apart from the correspondence stream; frame -1 is cam0's.
+# Tags of the noise streams, apart from the correspondence stream: one per observed frame k, and
+# cam0's own (seed sequences take only non-negative entries, so cam0 cannot be "frame -1").
 _FRAME_NOISE_STREAM = 7
-_CAM0_FRAME = -1
+_CAM0_NOISE_STREAM = 8
 
 
 @dataclass(frozen=True)
@@ -154,8 +155,8 @@ def _camera_box(shape: tuple[int, int], pixel_size: float, config: PerspPairConf
     return box
 
 
-def _frame_seed(seed: int, group: int, k: int) -> int:
-    tags = [int(seed), int(group), int(k), _FRAME_NOISE_STREAM]
+def _frame_seed(seed: int, group: int, k: int, stream: int = _FRAME_NOISE_STREAM) -> int:
+    tags = [int(seed), int(group), int(k), int(stream)]
     return int(np.random.SeedSequence(tags).generate_state(1)[0])
 
 
@@ -193,7 +194,7 @@ def _plan_group(group: int, seed: int, heights: np.ndarray, pixel_size: float,
     sun0 = Sun(azimuth_deg=config.cam0_sun[0], elevation_deg=config.cam0_sun[1])
     r0 = render_perspective(heights, pixel_size, cam0, sun0, photometry=config.photometry,
                             noise_std=config.noise_std,
-                            seed=_frame_seed(seed, group, _CAM0_FRAME) if config.noise_std > 0 else None)
+                            seed=_frame_seed(seed, group, 0, _CAM0_NOISE_STREAM) if config.noise_std > 0 else None)
     for _ in range(config.max_tries):
         pitch, roll = rng.uniform(0.0, config.max_angle_deg, size=2)
         radius = config.max_translation_m * math.sqrt(rng.uniform())

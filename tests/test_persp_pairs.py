@@ -138,3 +138,13 @@ def test_dem_smaller_than_footprint_writes_nothing(dem, tmp_path):
     with pytest.raises(InputError, match="footprint"):
         write_persp_pairs(out, dem, 1, small_config(altitude_m=3000.0), seed=0)
     assert not out.exists()
+
+
+def test_noisy_frames_are_seeded_per_view(dem, tmp_path):
+    """With sensor noise, both views of a group carry noise that is a pure function of the seed."""
+    cfg = small_config(noise_std=0.02)
+    a = write_persp_pairs(tmp_path / "a", dem, 1, cfg, seed=4)
+    b = write_persp_pairs(tmp_path / "b", dem, 1, cfg, seed=4)
+    assert tree_bytes(a) == tree_bytes(b)
+    quiet = write_persp_pairs(tmp_path / "quiet", dem, 1, small_config(), seed=4)
+    assert tree_bytes(a) != tree_bytes(quiet)
