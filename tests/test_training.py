@@ -340,3 +340,9 @@ def test_min_lit_fraction_decides_which_partly_lit_cells_are_matches(pool):
     assert gt_matches(0.25) > 0
     with pytest.raises(ParameterError, match=r"min_lit_fraction must lie in \(0, 1\] \(got 0.0\)"):
         TrainConfig(out="x", min_lit_fraction=0.0).validate()
+
+
+def test_validation_interval_must_be_positive():
+    # a zero interval would divide by zero at the first step, after the data is loaded
+    with pytest.raises(ParameterError, match=r"val_every must be positive \(got 0\)"):
+        TrainConfig(out="x", val_every=0).validate()

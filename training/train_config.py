@@ -77,7 +77,7 @@ class TrainConfig:
         if self.model not in MODEL_CONFIGS:
             raise ParameterError("model", f"{self.model!r} is not a model config (choose from "
                                  f"{', '.join(MODEL_CONFIGS)})")
-        for name in ("steps", "batch"):
+        for name in ("steps", "batch", "val_every"):
             if getattr(self, name) < 1:
                 raise ParameterError(name, f"must be positive (got {getattr(self, name)})")
         if not (self.lr > 0 and math.isfinite(self.lr)):
