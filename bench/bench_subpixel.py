@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     ]
     pairs = [(name, *case_pair(heights, s0, s1, shift, args.size, noise)) for name, s0, s1, shift, noise in cases]
     print(f"DEM seed {args.dem_seed}, {args.size} px crops; bias = median error (x, y) px of matches within 3 px")
-    print(f"| matcher | case | matches | RA-1 % | RA-5 % | bias x | bias y |")
+    print("| matcher | case | matches | RA-1 % | RA-5 % | bias x | bias y |")
     print("|---|---|---:|---:|---:|---:|---:|")
     for spec in args.matcher or ["loftr"]:
         matcher, note = make_matcher(spec)

@@ -99,7 +99,7 @@ def atomic_output(final_path: str | os.PathLike, suffix: str | None = None) -> I
 
 def write_failure(path: str | os.PathLike, err: BaseException, what: str = "write") -> OutputError:
     """The one-line :class:`OutputError` for a failed write of ``path``: "no space left on device
-    writing PATH, N MB free" when the disk is full (``ENOSPC``, or under :data:`FULL_DISK_BYTES`
+    writing PATH (N MB free)" when the disk is full (``ENOSPC``, or under :data:`FULL_DISK_BYTES`
     free: GDAL reports a full disk only as a failed write), else ``PATH: cannot WHAT (cause)``,
     with the cause GDAL chained rather than its "See previous exception" wrapper."""
     path = Path(path)
@@ -109,7 +109,7 @@ def write_failure(path: str | os.PathLike, err: BaseException, what: str = "writ
     except OSError:
         free = None
     if getattr(err, "errno", None) == errno.ENOSPC or (free is not None and free < FULL_DISK_BYTES):
-        return OutputError(f"no space left on device writing {path}, {(free or 0) / 1e6:.1f} MB free")
+        return OutputError(f"no space left on device writing {path} ({(free or 0) / 1e6:.1f} MB free)")
     cause = err.__cause__ or err
     return OutputError(f"{path}: cannot {what} ({first_line(cause)})")
 

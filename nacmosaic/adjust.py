@@ -5,14 +5,15 @@ Each frame k gets a correction ``H_k`` (3x3, grid pixels): a ground point that t
 georeferencing places at grid position p truly lies at ``H_k(p)``. A pair's correspondences
 (p_i, p_j) (the same ground point as placed by frames i and j) give residuals
 ``H_i(p_i) - H_j(p_j)`` in grid pixels. Fixed frames (the anchor, or a reference map) keep their
-given correction.
+given correction. Strips may add a smooth displacement along track (``along_track``, solved in
+:mod:`nacmosaic.adjust_alongtrack`); without it the plane-only solution below is unchanged.
 """
 
 from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -39,22 +40,28 @@ _TRANSLATION_PARAMS = {"translation": [0, 1], "similarity": [2, 3], "affine": [4
 
 @dataclass(frozen=True)
 class Constraint:
-    """Correspondences between frames i and j: (N, 2) grid pixels in each frame's input placement."""
+    """Correspondences between frames i and j: (N, 2) grid pixels in each frame's input placement;
+    ``lines_i``/``lines_j`` (N,): each point's frame line (pixel-centre row), needed for a frame
+    with the along-track model."""
 
     i: int
     j: int
     points_i: np.ndarray
     points_j: np.ndarray
+    lines_i: np.ndarray | None = None
+    lines_j: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class Adjustment:
     """Solved corrections (None for frames in no constraint and not fixed), per-constraint RMS
-    residual after adjustment (grid pixels), and the solver's message."""
+    residual after adjustment (grid pixels), the solver's message, and per frame its along-track
+    :class:`nacmosaic.alongtrack.Displacement` (None without one; empty list = none at all)."""
 
     transforms: list
     pair_rms: list
     message: str
+    displacements: list = field(default_factory=list)
 
 
 def frame_normalisation(bbox: tuple[float, float, float, float]) -> tuple[np.ndarray, float]:
@@ -97,7 +104,8 @@ def _params(a: np.ndarray, model: str) -> np.ndarray:
 
 def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: Mapping[int, np.ndarray],
            centres: np.ndarray, scales: np.ndarray, regularization: float = 10.0,
-           loss_scale_px: float = 1.0) -> Adjustment:
+           loss_scale_px: float = 1.0, along_track: Mapping | None = None,
+           smoothness: float | None = None) -> Adjustment:
     """Solve every frame's correction of type ``model``.
 
     ``fixed``: frame index -> its correction (kept as given; at least one per connected group).
@@ -106,7 +114,10 @@ def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: 
     the frame's edge by d pixels costs like ``regularization * d`` pixels of residual, so rotation,
     scale and perspective need the evidence of many correspondences (map-projected frames are
     off mainly by shifts; weak cross-strip pairs would otherwise let noise tilt whole rows).
-    Robust ``soft_l1`` loss with scale ``loss_scale_px`` pixels.
+    Robust ``soft_l1`` loss with scale ``loss_scale_px`` pixels. ``along_track``: frame index ->
+    :class:`nacmosaic.adjust_alongtrack.AlongTrack` for the free frames that also get a spline
+    displacement (their constraints must give ``lines_*``), with prior weight ``smoothness``
+    (None = :data:`nacmosaic.alongtrack.DEFAULT_SMOOTHNESS`).
     """
     check_model(model)
     k = _N_PARAMS[model]
@@ -115,6 +126,10 @@ def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: 
     index = {f: n for n, f in enumerate(free)}
     norms = {f: _norm(np.asarray(centres[f], float), float(scales[f])) for f in involved}
     theta0 = _start(constraints, model, fixed, involved, free, index, norms)
+    strips = {f: s for f, s in (along_track or {}).items() if f in index}
+    if strips:
+        return _adjust_along_track(n_frames, constraints, model, fixed, free, strips, norms, scales, theta0,
+                                   regularization, smoothness, loss_scale_px)
     weights = [np.sqrt(min(1.0, PAIR_WEIGHT_POINTS / max(len(c.points_i), 1))) for c in constraints]
     reg_mask = np.ones(k, bool)
     reg_mask[_TRANSLATION_PARAMS[model]] = False
@@ -144,6 +159,19 @@ def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: 
         theta, message = theta0, "nothing to solve"
     hs = transforms(theta)
     return Adjustment([hs.get(f) for f in range(n_frames)], _pair_rms(hs, constraints), str(message))
+
+
+def _adjust_along_track(n_frames, constraints, model, fixed, free, strips, norms, scales, theta0,
+                        regularization, smoothness, loss_scale_px) -> Adjustment:
+    """:func:`adjust` with spline displacements for the frames in ``strips``."""
+    from nacmosaic.adjust_alongtrack import solve
+    from nacmosaic.alongtrack import DEFAULT_SMOOTHNESS
+
+    smooth = DEFAULT_SMOOTHNESS if smoothness is None else float(smoothness)
+    hs, disp, rms, message = solve(constraints, model, fixed, free, strips, norms, scales, theta0, regularization,
+                                   smooth, loss_scale_px, MAX_SOLVER_EVALUATIONS)
+    return Adjustment([hs.get(f) for f in range(n_frames)], rms, message,
+                      [disp.get(f) for f in range(n_frames)])
 
 
 def _pair_rms(hs: Mapping[int, np.ndarray], constraints: Sequence[Constraint]) -> list[float]:

@@ -10,6 +10,7 @@ corrections are 3x3 transforms in mosaic-grid pixels (see :mod:`nacmosaic.adjust
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -19,9 +20,12 @@ from typing import Sequence
 import numpy as np
 
 from nacbase.atomic import check_output_path
-from nacbase.errors import InputError, ModelError, ParameterError, RegistrationError, first_line
+from nacbase.errors import ModelError, ParameterError, RegistrationError, first_line
 from nacbase.progress import track
+from nacmosaic.alongtrack import DEFAULT_KNOT_SPACING_LINES, check_spacing
+from nacmosaic.alongtrack_plot import write_displacement_plots
 from nacmosaic.compose import ComposeConfig, write_mosaic
+from nacmosaic.dem_tie import check_build_dem, gain_anchors, solve_with_ties, tie_frames
 from nacmosaic.engine import check_engine_options, open_engine
 from nacmosaic.frames import Frame, FrameStats, drop_duplicate_paths, frame_stats, open_frame, open_frames
 from nacmosaic.grid import mosaic_grid
@@ -33,7 +37,10 @@ from nacmosaic.pair_tasks import PairTask, run_pair_task
 from nacmosaic.register import NO_OVERLAP, PairRegistration, RegistrationConfig
 from nacmosaic.report import BuildRecord, build_report, preview_path, report_path, write_json, write_preview
 from nacmosaic.qgis_project import qgis_output_paths, write_qgis_outputs
+from nacmosaic.lit_check import check_frames_lit
+from nacmosaic.small_frames import reject_too_small
 from nacmosaic.solve import TONES, adjust_frames, tone_gains
+from nacmosaic.units import unit_scales
 from nacmosaic.worklock import WorkLock, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
@@ -41,8 +48,6 @@ log = logging.getLogger(__name__)
 DEFAULT_MATCHER = "loftr"
 FALLBACK_MATCHER = "sift"
 
-#: a frame whose p1-p99 contrast is at most this share of the median frame's is all shadow
-ALL_SHADOW_CONTRAST = 0.05
 #: output pixels of spare grid around the search margin, for resampling at the grid's edge
 GRID_MARGIN_PIXELS = 4
 #: a pair's shift may reach this many search margins (each frame may be off by one)...
@@ -66,6 +71,7 @@ class BuildConfig:
     matcher: str | None = None
     anchor: str | None = None
     reference: Path | None = None
+    dem: Path | None = None  # ground control: frames tied to renders of this DEM (nacmosaic.dem_tie)
     require_connected: bool = False
     tone: str = "none"
     sun_csv: Path | None = None
@@ -73,9 +79,12 @@ class BuildConfig:
     index_label: Path | None = None  # its PDS3 label, when not beside it
     matches_dir: Path | None = None
     overwrite: bool = False
+    fresh: bool = False  # clear the pair cache in <out>.work/pairs before registering
     workers: int = 1
     scheduler: str | None = None
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    # knots of the strips' displacement along track (registration.along_track picks the strips)
+    knot_spacing_lines: float = DEFAULT_KNOT_SPACING_LINES
     compose: ComposeConfig = field(default_factory=ComposeConfig)
 
     def validate(self) -> None:
@@ -87,6 +96,7 @@ class BuildConfig:
         if not self.search_margin_m >= 0:
             raise ParameterError("search_margin_m", f"{self.search_margin_m}: must be >= 0 metres")
         check_engine_options(self.workers, self.scheduler)
+        check_spacing(self.knot_spacing_lines)
         if self.index is not None:
             from nacmosaic.products.cumindex import label_beside
 
@@ -122,41 +132,115 @@ def _build(inputs: list[Path], output: Path, config: BuildConfig, engine, t_star
     matcher, matcher_name, fallback = choose_matcher(config.matcher)
     matcher_spec = MatcherSpec.of(matcher_name, matcher)
     record = BuildRecord(inputs, output, config, matcher_name, matcher_fallback=fallback)
-    frames, stats = load_frames(inputs, config.sun_csv)
-    if config.index is not None:
-        from nacmosaic.index_sun import with_index_sun
-
-        frames = with_index_sun(frames, config.index, config.index_label, parse_crs(config.crs) or frames[0].crs)
+    frames, stats, place = _load_inputs(record, config)
     record.frames, record.stats, record.ref_index = with_reference(frames, stats, config.reference)
     anchor = anchor_index(config.anchor, frames)
+    margin_m = _search_margin_m(frames, config.search_margin_m, place)
     record.grid = mosaic_grid(record.frames, parse_crs(config.crs), config.res,
-                              margin_m=config.search_margin_m + GRID_MARGIN_PIXELS * (config.res or 0))
-    margin_px = config.search_margin_m / record.grid.res
+                              margin_m=margin_m + GRID_MARGIN_PIXELS * (config.res or 0))
+    margin_px = margin_m / record.grid.res
+    dem = check_build_dem(config.dem, record.frames, len(record.inputs), record.grid, margin_px) if config.dem else None
     pairs = overlap_pairs([footprint(f, record.grid) for f in record.frames], margin_px)
     record.excluded = exclude_isolated(record.frames, pairs, record.ref_index, config.require_connected)
     if anchor is not None and anchor in record.excluded:
         raise ParameterError("anchor", f"{config.anchor}: that frame overlaps no other frame")
 
-    record.results = register_pairs(record, pairs, matcher_spec, margin_px, PairCache(workdir), engine)
-    record.solution = adjust_frames(record.frames, record.results, config.registration.model, anchor,
-                                    record.ref_index, record.excluded, config.require_connected, record.grid)
-    record.gains = tone_gains(len(record.frames), record.results, config.tone, record.solution.anchors)
+    cache = PairCache(workdir)
+    if config.fresh:
+        cache.clear()
+    record.results = register_pairs(record, pairs, matcher_spec, margin_px, cache, engine)
+    if place is not None:  # index priors: move them by their pair fits before the adjustment
+        from nacmosaic.index_reseat import reseat
+
+        record.frames, record.results, _ = reseat(record.frames, record.results, record.grid)
+        frames = record.frames[:len(frames)]
+    if dem is not None:  # renders join record.frames after the inputs (and the reference), never composited
+        record.dem_ties = tie_frames(record, dem, margin_px, matcher_spec, PairCache(workdir), engine, workdir / "dem")
+    solve = functools.partial(_adjust, record, config, anchor)
+    record.solution = solve() if dem is None else solve_with_ties(solve, record.dem_ties, record.excluded)
+    record.units, record.gains = _gains(record, frames, stats)
     record.mosaic = write_mosaic(frames, stats, record.solution.transforms, record.gains, record.grid, output,
-                                 config.compose, lock.scratch("mosaic.tiles", ".tif"), engine)
+                                 config.compose, lock.scratch("mosaic.tiles", ".tif"), engine,
+                                 displacements=record.solution.displacements)
     write_preview(output, preview_path(output))
+    record.displacement_plots = write_displacement_plots(record, output)
     if config.matches_dir:
-        record.match_pictures = write_match_pictures(record.frames, record.grid, record.results,
-                                                     Path(config.matches_dir))
+        record.match_pictures = _match_pictures(record, Path(config.matches_dir))
     report = build_report(record, time.perf_counter() - t_start)
     write_json(report_path(output), report)
     write_qgis_outputs(record, report)  # <out>.footprints.gpkg and <out>.qgs
     return report
 
 
+def _load_inputs(record: BuildRecord, config: BuildConfig):
+    """The input frames and their statistics, placed by the index where they have no map
+    georeferencing and given its sun geometry. Returns ``(frames, stats, placer or None)``."""
+    place = None
+    if config.index is not None:  # priors from index footprints for unprojected frames
+        from nacmosaic.index_placement import index_placer
+
+        place = index_placer(config.index, config.index_label, parse_crs(config.crs))
+    frames, stats = load_frames(record.inputs, config.sun_csv, place)
+    if config.index is not None:
+        from nacmosaic.index_sun import with_index_sun
+
+        placed = next((f for f in frames if f.georeferenced or f.placement is not None), frames[0])
+        frames = with_index_sun(frames, config.index, config.index_label, parse_crs(config.crs) or placed.crs,
+                                rows=place.rows)
+        record.inputs = [f.path for f in frames]  # an unprojected frame the index lacks is left out
+    return frames, stats, place
+
+
+def _search_margin_m(frames: Sequence[Frame], asked_m: float, place) -> float:
+    """The search margin (metres): as asked, or with index priors (``place``) at least what covers
+    the least certain prior (:func:`nacmosaic.index_placement.search_margin_m`)."""
+    if place is None:
+        return asked_m
+    from nacmosaic.index_placement import search_margin_m
+
+    return search_margin_m(frames, asked_m)
+
+
+def _gains(record: BuildRecord, frames: Sequence[Frame], stats: Sequence[FrameStats]):
+    """The mosaic's units (:mod:`nacmosaic.units`) and each frame's gain: its units' factor times
+    its tone gain. Only composited ``frames`` count for units: a reference map or a DEM render has
+    units of its own that no mosaic pixel takes."""
+    anchors = gain_anchors(record.solution, record.dem_ties)
+    units = unit_scales(frames, stats, _units_reference(anchors, record.solution, len(frames)))
+    factors = np.ones(len(record.frames))
+    factors[:len(frames)] = units.factors
+    return units, tone_gains(len(record.frames), record.results, record.config.tone, anchors, factors)
+
+
+def _match_pictures(record: BuildRecord, folder: Path) -> list:
+    """One picture per pair, and with ``--dem`` one per frame beside its render."""
+    pictures = write_match_pictures(record.frames, record.grid, record.results, folder)
+    if record.dem_ties is not None:  # on the working grid frame and render were matched on
+        pictures += write_match_pictures(record.frames, record.dem_ties.work_grid,
+                                         record.dem_ties.registrations(), folder)
+    return pictures
+
+
+def _adjust(record: BuildRecord, config: BuildConfig, anchor: int | None, ties=(), ground=(), excluded=None):
+    """The global adjustment over the accepted pairs plus ``ties`` (DEM ties, whose renders
+    ``ground`` are fixed), leaving out ``excluded`` (default: the build's excluded frames)."""
+    return adjust_frames(record.frames, [*record.results, *ties], config.registration.model, anchor,
+                         record.ref_index, record.excluded if excluded is None else excluded,
+                         config.require_connected, record.grid, config.registration.along_track, config.knot_spacing_lines,
+                         ground=ground)
+
+
+def _units_reference(anchors: Sequence[int], solution, n_inputs: int) -> int:
+    """The input frame whose units the mosaic takes: the main group's tone anchor when it is an
+    input frame (not the reference map or a DEM render), else the first input frame."""
+    main = anchors[solution.main_group] if anchors else 0
+    return main if main < n_inputs else 0
+
+
 def validate(inputs: Sequence[Path], output: Path, config: BuildConfig) -> None:
     """Check options and output paths before any work (never write over an input)."""
     config.validate()
-    all_inputs = list(inputs) + ([Path(config.reference)] if config.reference else [])
+    all_inputs = list(inputs) + [Path(p) for p in (config.reference, config.dem) if p]
     check_output_path(output, all_inputs, config.overwrite)
     for side in (report_path(output), preview_path(output), *qgis_output_paths(output)):
         check_output_path(side, all_inputs, config.overwrite)  # side outputs obey --overwrite too
@@ -188,17 +272,13 @@ def choose_matcher(name: str | None):
 # Input stages
 
 
-def load_frames(inputs: Sequence[Path], sun_csv: Path | None) -> tuple[list[Frame], list[FrameStats]]:
-    """Open every frame and measure its brightness; an all-shadow or empty frame is an error."""
-    frames = open_frames(inputs, sun_csv)
+def load_frames(inputs: Sequence[Path], sun_csv: Path | None, place=None) -> tuple[list[Frame], list[FrameStats]]:
+    """Open every frame (``place``: see :func:`nacmosaic.frames.open_frames`) and measure its
+    brightness; an all-shadow or empty frame is an error."""
+    frames = open_frames(inputs, sun_csv, place)
     stats = [frame_stats(f) for f in track(frames, "frame statistics", len(frames))]
     if len(frames) > 1:
-        typical = float(np.median([s.contrast for s in stats]))
-        for f, s in zip(frames, stats):
-            if s.valid_fraction == 0:
-                raise InputError(f"{f.path}: has no valid pixels (all nodata); remove it from the inputs")
-            if s.contrast <= ALL_SHADOW_CONTRAST * typical:
-                raise InputError(f"{f.path}: all shadow (no lit terrain to register); remove it from the inputs")
+        check_frames_lit(frames, stats)  # all nodata or all shadow, among frames of the same units
     return frames, stats
 
 
@@ -272,10 +352,13 @@ def register_pairs(record: BuildRecord, pairs, matcher_spec: MatcherSpec, margin
     config, frames, stats, grid = record.config.registration, record.frames, record.stats, record.grid
     keys = [cache.key(frames[p.i], frames[p.j], p.window, grid, matcher_spec, config) for p in pairs]
     results = [cache.load(key, p.i, p.j) for key, p in zip(keys, pairs)]
-    todo = [n for n, r in enumerate(results) if r is None]
     for r in results:
         if r is not None:
             _log_pair(frames, r, " (cached)")
+    for n, r in reject_too_small(frames, grid, pairs).items():  # a 5 x 5 px frame: rejected, not matched
+        results[n] = r
+        _log_pair(frames, r)
+    todo = [n for n, r in enumerate(results) if r is None]
     tasks = [PairTask(frames[pairs[n].i], frames[pairs[n].j], grid, pairs[n].window, config,
                       (stats[pairs[n].i].shadow_level, stats[pairs[n].j].shadow_level), pairs[n].i, pairs[n].j,
                       max_shift_px(margin_px)) for n in todo]

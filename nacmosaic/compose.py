@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -19,13 +19,17 @@ import cv2
 import numpy as np
 import rasterio
 import rasterio.shutil
+from rasterio._err import CPLE_BaseError
 from rasterio.errors import RasterioError
 from rasterio.windows import Window
 
 from nacbase.atomic import atomic_output, write_failure
 from nacbase.errors import ParameterError
+from nacbase.gdal_messages import gdal_failures
 from nacbase.rasters import open_raster
+from nacmosaic.alongtrack import DisplacedPull, displaced_bbox
 from nacmosaic.blend import get_blender
+from nacmosaic.coverage import cells_in_grid, data_cells, tiles_reached
 from nacmosaic.engine import SerialEngine
 from nacmosaic.frames import Frame, FrameStats
 from nacmosaic.grid import EDGE_TOLERANCE_PX, MosaicGrid, frame_edge_points, frame_to_grid
@@ -79,10 +83,13 @@ class Placement:
     (frame units) and its bounding box in output grid pixel-edge coordinates (x0, y0, x1, y1)."""
 
     frame: Frame
-    pull: np.ndarray
+    pull: "np.ndarray | DisplacedPull"  # DisplacedPull: a strip with its along-track displacement
     gain: float
     shadow_level: float
     bbox: tuple[float, float, float, float]
+    #: boxes (N, 4) of output-grid pixel edges where the frame may hold data (nacmosaic.coverage);
+    #: None = anywhere in ``bbox``
+    cells: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -96,25 +103,35 @@ class WrittenMosaic:
 
 
 def write_mosaic(frames: Sequence[Frame], stats: Sequence[FrameStats], transforms, gains, grid: MosaicGrid,
-                 output: Path, config: ComposeConfig, scratch: Path, engine=None) -> WrittenMosaic:
+                 output: Path, config: ComposeConfig, scratch: Path, engine=None,
+                 displacements=None) -> WrittenMosaic:
     """Composite every placed frame (``transforms``: corrections in working-grid pixels, None =
-    left out) into ``output`` (COG, written atomically; the tiles stream through the run's own
-    ``scratch`` file, removed on every way out; ``engine`` computes them, see :func:`compose`)."""
+    left out; ``displacements``: per frame its along-track displacement or None, see
+    :mod:`nacmosaic.alongtrack`) into ``output`` (COG, written atomically; the tiles stream
+    through the run's own ``scratch`` file, removed on every way out; ``engine`` computes them,
+    see :func:`compose`)."""
     keep = [k for k, h in enumerate(transforms) if h is not None and k < len(frames)]
-    bboxes = {k: corrected_bbox(frames[k], grid, transforms[k]) for k in keep}
+    disp = {k: displacements[k] for k in keep
+            if displacements and k < len(displacements) and displacements[k] is not None}
+    bboxes = {k: corrected_bbox(frames[k], grid, transforms[k], disp.get(k)) for k in keep}
     out_grid, c0, r0 = output_grid(grid, list(bboxes.values()))
     to_out, from_out = shift_matrix(-c0, -r0), shift_matrix(c0, r0)
     placements = []
     for k in keep:
         pull = to_out @ np.linalg.inv(transforms[k]) @ from_out
+        if k in disp:
+            pull = DisplacedPull(pull, disp[k])
         b = bboxes[k]
         placements.append(Placement(frames[k], pull, float(gains[k]), stats[k].shadow_level,
                                     (b[0] - c0, b[1] - r0, b[2] - c0, b[3] - r0)))
+    # only the tiles a frame's data reaches warp it (a header far larger than its data costs nothing)
+    placements = [replace(pl, cells=cells_in_grid(pl.frame, grid, transforms[k], data_cells(pl.frame), bboxes[k],
+                                                   (c0, r0))) for k, pl in zip(keep, placements)]
     dtype, nodata = output_dtype([frames[k] for k in keep])
     try:
         counts = compose(placements, out_grid, scratch, dtype, nodata, config, engine)
         with atomic_output(output) as final_tmp:
-            write_cog(scratch, final_tmp)
+            write_cog(scratch, final_tmp, output)
     finally:
         scratch.unlink(missing_ok=True)
     counts.update(dtype=dtype, nodata=nodata)
@@ -132,9 +149,13 @@ def output_dtype(frames: Sequence[Frame]) -> tuple[str, float]:
     return dtype, first.nodata if first.nodata is not None else 0
 
 
-def corrected_bbox(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -> tuple[float, float, float, float]:
-    """Bounds (grid pixel-edge coordinates) of a frame after its correction."""
+def corrected_bbox(frame: Frame, grid: MosaicGrid, correction: np.ndarray,
+                   displacement=None) -> tuple[float, float, float, float]:
+    """Bounds (grid pixel-edge coordinates) of a frame after its correction (and its along-track
+    displacement, whose extremes grow the bounds on each side)."""
     p = apply(correction, frame_to_grid(frame, grid, frame_edge_points(frame)))
+    if displacement is not None:
+        return displaced_bbox(p, displacement)
     return float(p[:, 0].min() + 0.5), float(p[:, 1].min() + 0.5), float(p[:, 0].max() + 0.5), float(p[:, 1].max() + 0.5)
 
 
@@ -149,10 +170,12 @@ def output_grid(grid: MosaicGrid, bboxes: Sequence[tuple[float, float, float, fl
 
 
 def output_profile(grid: MosaicGrid, dtype: str, nodata: float) -> dict:
-    """Profile of the tiled working GeoTIFF the tiles stream into."""
+    """Profile of the tiled working GeoTIFF the tiles stream into. Sparse: the blocks of tiles no
+    frame reaches are never stored, and read back as nodata."""
     return dict(driver="GTiff", width=grid.width, height=grid.height, count=1, dtype=dtype,
                 crs=grid.crs, transform=grid.transform, nodata=nodata, tiled=True,
-                blockxsize=BLOCK_PX, blockysize=BLOCK_PX, compress="deflate", zlevel=1, bigtiff="IF_SAFER")
+                blockxsize=BLOCK_PX, blockysize=BLOCK_PX, compress="deflate", zlevel=1, bigtiff="IF_SAFER",
+                sparse_ok=True)
 
 
 def _tiles(width: int, height: int, tile: int):
@@ -195,24 +218,35 @@ def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype:
     halo = int(math.ceil(max(blender.halo, ramp + RAMP_HALO_PX) / align) * align)
     tile = int(math.ceil(config.tile / align) * align)
     tiles = list(_tiles(grid.width, grid.height, tile))
-    jobs = [TileJob(box, halo, _reaching(placements, box, halo), grid, dtype, nodata, config) for box in tiles]
+    reach = [None if pl.cells is None else tiles_reached(pl.cells, grid.width, grid.height, tile, halo)
+             for pl in placements]
+    placements = [replace(pl, cells=None) for pl in placements]  # jobs need not carry them (to workers)
+    jobs = [TileJob(box, halo, _reaching(placements, box, halo, reach, tile), grid, dtype, nodata, config)
+            for box in tiles]
     warn_if_large(grid, jobs, dtype)
+    # a tile no frame's data reaches is never computed nor written: its blocks stay unstored in
+    # the sparse working file, which reads them as nodata
+    todo = [n for n, job in enumerate(jobs) if job.placements]
     written = 0
     try:
         with open_raster(dst, "w", **output_profile(grid, dtype, nodata)) as out:
-            blocks = (engine or SerialEngine()).map(compose_tile, jobs, "compose tiles", bounded=True)
-            for (c, r, w, h), (block, has_data) in zip(tiles, blocks):
+            blocks = (engine or SerialEngine()).map(compose_tile, [jobs[n] for n in todo], "compose tiles",
+                                                    bounded=True)
+            for n, (block, has_data) in zip(todo, blocks):
                 written += has_data
-                out.write(block, 1, window=Window(c, r, w, h))
-    except RasterioError as err:
+                out.write(block, 1, window=Window(*tiles[n]))
+        with open_raster(dst):  # a file whose closing failed (a full disk) may have no directory
+            pass
+    except (RasterioError, CPLE_BaseError) as err:
         raise write_failure(dst, err, "write the mosaic") from None
-    return {"tiles": len(tiles), "tiles_with_data": written, "tile": tile, "halo": halo}
+    return {"tiles": len(tiles), "tiles_with_data": written, "tiles_composed": len(todo), "tile": tile,
+            "halo": halo}
 
 
 def warn_if_large(grid: MosaicGrid, jobs: Sequence[TileJob], dtype: str) -> bool:
     """Warn, before compositing, when the mosaic exceeds :data:`LARGE_MOSAIC_PIXELS`: its size in
-    pixels and metres, the tiles some frame's bounding box reaches (the others are written as
-    nodata without reading any frame) and an upper bound of the disk it needs (those tiles
+    pixels and metres, the tiles some frame's data reaches (:mod:`nacmosaic.coverage`; the others
+    are left nodata without reading any frame) and an upper bound of the disk it needs (those tiles
     uncompressed, with overviews, in the scratch file and the COG). Returns whether it warned."""
     pixels = grid.width * grid.height
     if pixels <= LARGE_MOSAIC_PIXELS:
@@ -220,20 +254,25 @@ def warn_if_large(grid: MosaicGrid, jobs: Sequence[TileJob], dtype: str) -> bool
     reached = [j for j in jobs if j.placements]
     reached_px = sum(j.box[2] * j.box[3] for j in reached)
     disk = 2 * reached_px * np.dtype(dtype).itemsize * (1 + OVERVIEW_SHARE)
-    log.warning("the mosaic is %d x %d px (%.1f Gpx, %.0f x %.0f km): %d of %d tiles lie inside a frame's "
-                "bounds and will be composed; up to %.1f GB of disk (scratch and COG, before compression). "
+    log.warning("the mosaic is %d x %d px (%.1f Gpx, %.0f x %.0f km): %d of %d tiles hold frame data "
+                "and will be composed; up to %.1f GB of disk (scratch and COG, before compression). "
                 "If that is more than the frames cover, check their sizes and georeferencing.",
                 grid.width, grid.height, pixels / 1e9, grid.width * grid.res / 1e3, grid.height * grid.res / 1e3,
                 len(reached), len(jobs), disk / 1e9)
     return True
 
 
-def _reaching(placements: Sequence[Placement], box: tuple[int, int, int, int], halo: int) -> tuple[Placement, ...]:
-    """The placements whose bbox touches the tile ``box`` grown by ``halo`` pixels, in order."""
+def _reaching(placements: Sequence[Placement], box: tuple[int, int, int, int], halo: int,
+              reach: Sequence[np.ndarray | None] | None = None, tile: int = 1) -> tuple[Placement, ...]:
+    """The placements whose bbox touches the tile ``box`` grown by ``halo`` pixels, in order, and
+    (``reach``: per placement, its :func:`nacmosaic.coverage.tiles_reached` of ``tile`` px tiles,
+    None = bbox only) whose data reaches that tile."""
     c, r, w, h = box
     hc0, hr0, hw, hh = c - halo, r - halo, w + 2 * halo, h + 2 * halo
-    return tuple(pl for pl in placements
-                 if not (pl.bbox[2] < hc0 or pl.bbox[3] < hr0 or pl.bbox[0] > hc0 + hw or pl.bbox[1] > hr0 + hh))
+    hits = reach if reach is not None else [None] * len(placements)
+    return tuple(pl for pl, hit in zip(placements, hits)
+                 if not (pl.bbox[2] < hc0 or pl.bbox[3] < hr0 or pl.bbox[0] > hc0 + hw or pl.bbox[1] > hr0 + hh)
+                 and (hit is None or hit[r // tile, c // tile]))
 
 
 def compose_tile(job: TileJob) -> tuple[np.ndarray, bool]:
@@ -285,11 +324,16 @@ def to_dtype(values: np.ndarray, valid: np.ndarray, dtype: str, nodata: float) -
     return out
 
 
-def write_cog(src: Path, dst: Path) -> None:
+def write_cog(src: Path, dst: Path, named: Path | None = None) -> None:
     """Copy the tiled working GeoTIFF to a Cloud-Optimized GeoTIFF (deflate, 512 px blocks,
-    internal overviews by averaging)."""
+    internal overviews by averaging). A copy during which GDAL signalled an error is a failure
+    even when GDAL finishes it (on a full disk the COG driver does, leaving blocks cut short).
+    ``named``: the path errors name (the final output ``dst`` is a temporary of), default ``dst``."""
     try:
-        rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=BLOCK_PX,
-                             overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER")
-    except RasterioError as err:
-        raise write_failure(dst, err, "write the COG") from None
+        with gdal_failures() as failures:
+            rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=BLOCK_PX,
+                                 overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER")
+    except (RasterioError, CPLE_BaseError) as err:
+        raise write_failure(named or dst, err, "write the COG") from None
+    if failures:
+        raise write_failure(named or dst, OSError(failures[0]), "write the COG")

@@ -34,6 +34,9 @@ GPKG_VERSION = "1.2"
 #: GDAL re-reads the SRS it just stored for the first layer in a slightly different WKT and says it
 #: registers a new entry when the second layer uses it; it reuses the one entry all the same
 _SRS_NOTE = "Passed SRS uses .* identification, but its definition is not compatible"
+#: pyogrio's note on a layer without a CRS (a mosaic in pixel coordinates, whose frames have no
+#: georeferencing): the report already says so, and the layers are right in those coordinates
+_NO_CRS_NOTE = "'crs' was not provided"
 #: WKB: little-endian byte order flag and the geometry type codes (ISO / OGC simple features)
 _WKB_LITTLE_ENDIAN = 1
 _WKB_LINESTRING = 2
@@ -102,6 +105,7 @@ def write_footprints(record: "BuildRecord", report: dict, path: Path) -> str | N
     wkt, code = crs_wkt_for_output(crs, samples)
     with atomic_output(path) as tmp, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_SRS_NOTE)
+        warnings.filterwarnings("ignore", message=_NO_CRS_NOTE)
         try:
             for layer, geoms, cols, kind, append in (
                     (FRAMES_LAYER, [polygon_wkb(o) for o in outlines], frames_cols, "Polygon", False),

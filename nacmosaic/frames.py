@@ -13,7 +13,7 @@ import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -31,6 +31,9 @@ from nacmosaic.products import Product, describe_product
 from nacmosaic.products.pixels import read_pixels
 from nacmosaic.products.product import check_readable
 from nacmosaic.sun import FrameSun, label_tags, read_sun_csv, sun_for_frame
+
+if TYPE_CHECKING:
+    from nacmosaic.strip_placement import StripPlacement
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +68,9 @@ class Frame:
     mask (nodata, mask band or alpha) and finiteness, and from the product's special values.
     ``product``: what the label says the file is (kind, product id, units, pixel model: EDR
     decompanding, CDR scaling, special pixels, NAC-R mirroring), see :mod:`nacmosaic.products`.
+    ``placement``: for a frame placed without map georeferencing (an index footprint,
+    :mod:`nacmosaic.index_placement`), its line-by-line pixel <-> map mapping in ``crs``; then
+    ``transform`` is only its best-fitting Affine (pixel size, reports). None = ``transform`` places it.
     """
 
     path: Path
@@ -77,6 +83,7 @@ class Frame:
     sun: FrameSun | None
     georeferenced: bool
     product: Product | None = None
+    placement: "StripPlacement | None" = None
 
     @property
     def name(self) -> str:
@@ -129,17 +136,22 @@ def open_frame(path: str | os.PathLike, sun_table: Mapping[str, FrameSun] | None
     return frame
 
 
-def open_frames(paths: Sequence[str | os.PathLike], sun_csv: str | os.PathLike | None = None) -> list[Frame]:
-    """Open every input frame; frames without georeferencing get the first frame's pixel frame
-    (its CRS and transform, or plain pixel coordinates) with a warning."""
+def open_frames(paths: Sequence[str | os.PathLike], sun_csv: str | os.PathLike | None = None,
+                place: Callable[[list[Frame]], list[Frame]] | None = None) -> list[Frame]:
+    """Open every input frame; ``place`` (e.g. index placement, :mod:`nacmosaic.index_placement`)
+    may then place frames or leave some out; frames still without georeferencing get the first
+    frame's pixel frame (its CRS and transform, or plain pixel coordinates) with a warning."""
     if not paths:
         raise InputError("no input frames given")
     table = read_sun_csv(sun_csv) if sun_csv else None
     frames = [open_frame(p, table) for p in paths]
-    first = frames[0]
+    if place is not None:
+        frames = place(frames)
+    # the pixel frame lent to unplaced frames is a placed frame's, whatever the input order
+    first = next((f for f in frames if f.georeferenced or f.placement is not None), frames[0])
     out = []
     for f in frames:
-        if not f.georeferenced:
+        if not f.georeferenced and f.placement is None:
             log.warning("%s has no georeferencing: placing it in the pixel frame of %s "
                         "(registration must find its position; use a large search margin)",
                         f.name, first.name)
@@ -183,6 +195,8 @@ def source_coords(frame: Frame, map_x: np.ndarray, map_y: np.ndarray, map_crs: C
         tr = Transformer.from_crs(map_crs.to_wkt(), frame.crs.to_wkt(), always_xy=True)
         mx, my = tr.transform(mx, my)
         mx, my = np.asarray(mx), np.asarray(my)
+    if frame.placement is not None:
+        return frame.placement.map_to_pixel(mx, my)
     xy = map_to_pixel_centre(frame.transform, np.stack([mx.ravel(), my.ravel()], axis=1))
     return xy[:, 0].reshape(mx.shape), xy[:, 1].reshape(mx.shape)
 

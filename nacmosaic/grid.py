@@ -74,8 +74,12 @@ def frame_edge_points(frame: Frame, n: int = EDGE_POINTS) -> np.ndarray:
 
 
 def frame_to_map(frame: Frame, points_xy: np.ndarray, crs: CRS | None) -> np.ndarray:
-    """Frame pixel-centre points -> map metres in ``crs``, (N, 2)."""
-    m = pixel_centre_to_map(frame.transform, points_xy)
+    """Frame pixel-centre points -> map metres in ``crs``, (N, 2) (through the frame's
+    ``placement`` when it has one, else its ``transform``)."""
+    if frame.placement is not None:
+        m = frame.placement.pixel_to_map(points_xy)
+    else:
+        m = pixel_centre_to_map(frame.transform, points_xy)
     if crs is not None and frame.crs is not None and not same_crs(crs, frame.crs):
         from pyproj import Transformer
 
@@ -104,13 +108,13 @@ def mosaic_grid(frames: Sequence[Frame], crs: CRS | None = None, res: float | No
                 margin_m: float = 0.0) -> MosaicGrid:
     """A north-up grid covering every frame's footprint grown by ``margin_m`` metres.
 
-    ``crs`` defaults to the first frame's CRS, ``res`` (metres per pixel) to the finest input.
-    The grid's pixel edges fall on the first frame's lattice when resolutions agree, so that
-    frame is not resampled.
+    ``crs`` defaults to the CRS of the first placed frame (georeferenced or index-placed), ``res``
+    (metres per pixel) to the finest input. The grid's pixel edges fall on that frame's lattice
+    when resolutions agree, so that frame is not resampled.
     """
     if not frames:
         raise InputError("no frames to mosaic")
-    first = frames[0]
+    first = next((f for f in frames if f.georeferenced or f.placement is not None), frames[0])
     crs = crs if crs is not None else first.crs
     if res is None:
         res = min(_pixel_size_in(f, crs) for f in frames)
@@ -120,7 +124,7 @@ def mosaic_grid(frames: Sequence[Frame], crs: CRS | None = None, res: float | No
     minx, miny = pts.min(axis=0) - margin_m
     maxx, maxy = pts.max(axis=0) + margin_m
     ox, oy = first.transform.c, first.transform.f
-    if first.transform.e > 0:  # a plain pixel frame (y grows down in map units too)
+    if first.transform.e > 0 and first.placement is None:  # a plain pixel frame (y grows down in map units too)
         x0 = ox + _floor((minx - ox) / res) * res
         y0 = oy + _floor((miny - oy) / res) * res
         transform = Affine(res, 0, x0, 0, res, y0)

@@ -56,11 +56,13 @@ def sun_from_row(row: dict, crs=None) -> FrameSun | None:
 
 
 def with_index_sun(frames: Sequence[Frame], index: str | os.PathLike, index_label: str | os.PathLike | None,
-                   crs) -> list[Frame]:
+                   crs, rows: dict[str, dict] | None = None) -> list[Frame]:
     """``frames`` with the sun from the index for every frame found by product id (unless a
-    ``--sun`` CSV gave it); a frame missing from the index keeps its own sun, with a warning."""
+    ``--sun`` CSV gave it); a frame missing from the index keeps its own sun, with a warning.
+    ``rows``: the frames' rows already read (keyed by product id), else the index is scanned."""
     ids = [frame_product_id(f) for f in frames]
-    rows = index_rows(ids, index, index_label)
+    if rows is None:
+        rows = index_rows(ids, index, index_label)
     out = []
     for f, pid in zip(frames, ids):
         row = rows.get(pid)

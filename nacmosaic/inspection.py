@@ -23,9 +23,6 @@ log = logging.getLogger(__name__)
 #: expected error of a map-projected product's own georeferencing (uncontrolled NAC products
 #: disagree by tens of metres; NAC pointing is good to about 20 m after calibration)
 CRS_ERROR = "tens of m (uncontrolled georeferencing)"
-#: expected error of an index footprint: 0.01 deg corners (about 300 m in latitude), relief
-#: displacement and pointing; plan for 500 m
-INDEX_FOOTPRINT_ERROR_M = 500.0
 USE, WARN, REFUSE = "use", "use with warning", "refuse"
 
 
@@ -73,6 +70,10 @@ def inspect_files(paths: Sequence[str | os.PathLike], index: str | os.PathLike |
         results.append(rec)
     rows = _index_rows(frames, index, index_label) if index is not None else None
     crs = next((f.crs for f in frames.values() if f.crs is not None), None)
+    if crs is None and rows:  # as build --index does: a polar or centred stereographic grid
+        from nacmosaic.index_placement import default_crs
+
+        crs = default_crs(list(rows.values()))
     for k, frame in frames.items():
         _describe(results[k], frame, rows, crs)
     _check_summing(results)
@@ -100,7 +101,8 @@ def _describe(rec: Inspection, frame: Frame, rows: dict[str, dict] | None, crs) 
         if row is None:
             rec.notes.append(f"{frame.name}: product {rec.product_id} is not in the index")
         else:
-            rec.notes += _row_checks(frame, row)
+            if frame.georeferenced:  # an unprojected frame's row is checked by its placement below
+                rec.notes += _row_checks(frame, row)
             if (sun is None or sun.source != EXPLICIT_SOURCE) and sun_from_row(row) is not None:
                 sun = sun_from_row(row, crs)
     if sun is not None:
@@ -111,14 +113,37 @@ def _describe(rec: Inspection, frame: Frame, rows: dict[str, dict] | None, crs) 
     if frame.georeferenced:
         rec.placement, rec.placement_error = "CRS", CRS_ERROR
     elif row is not None:
-        rec.placement = "index footprint"
-        rec.placement_error = f"~{INDEX_FOOTPRINT_ERROR_M:.0f} m"
-        rec.notes.append(f"{frame.name}: build does not place frames from index footprints yet: it is placed "
-                         "by registration alone, in the first frame's pixel frame")
+        _index_placement(rec, frame, row, crs)
+    elif rows is not None:
+        rec.action = REFUSE
+        rec.notes.insert(0, f"{frame.name}: no map georeferencing and not in the index: build --index leaves it out "
+                            "(nothing places it; add its index row or map-project it)")
+        return
     else:
         rec.notes.append(f"{frame.name}: no map georeferencing and no index row: placed by registration alone, "
-                         "in the first frame's pixel frame")
-    rec.action = WARN if rec.notes else USE
+                         "in the first frame's pixel frame (give --index for a placement prior)")
+    if rec.action != REFUSE:
+        rec.action = WARN if rec.notes else USE
+
+
+def _index_placement(rec: Inspection, frame: Frame, row: dict, crs) -> None:
+    """The placement prior ``build --index`` gives an unprojected frame, or the refusal."""
+    from nacmosaic.index_placement import (
+        IndexPlacementError,
+        default_crs,
+        orientation_notes,
+        placement_from_row,
+    )
+
+    try:
+        placement = placement_from_row(frame, row, crs or default_crs([row]))
+    except IndexPlacementError as err:
+        rec.action = REFUSE
+        rec.notes.insert(0, str(err))
+        return
+    rec.placement = "index footprint"
+    rec.placement_error = f"~{placement.error_m:.0f} m, search margin {placement.margin_m:.0f} m"
+    rec.notes += orientation_notes(frame, row, placement)
 
 
 def _row_checks(frame: Frame, row: dict) -> list[str]:

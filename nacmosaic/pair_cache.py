@@ -4,7 +4,8 @@ Each pair is one ``.npz`` (written atomically) named by a key that hashes everyt
 depends on: both input files (path, size, modification time, georeferencing), the overlap
 window, the working grid, the matcher (its name and the sha256 of its model graphs, so a replaced
 or upgraded model file registers the pairs again), the registration settings and
-:data:`CACHE_VERSION`.
+:data:`CACHE_VERSION`. A cached result is therefore reused only where registering again would give
+the same one: ``--overwrite`` (which replaces outputs) keeps the cache; ``--fresh`` clears it.
 """
 
 from __future__ import annotations
@@ -51,6 +52,17 @@ class PairCache:
                            asdict(config), CACHE_VERSION],
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:KEY_DIGITS]
+
+    def clear(self) -> int:
+        """Remove every stored pair (``--fresh``): the next registrations all run again. Call it
+        only with the work folder locked. Returns how many were removed."""
+        removed = 0
+        for path in sorted(self.folder.glob("*.npz")) if self.folder.is_dir() else []:
+            path.unlink(missing_ok=True)
+            removed += 1
+        if removed:
+            log.info("--fresh: %d cached pair result(s) removed from %s", removed, self.folder)
+        return removed
 
     def save(self, key: str, r: PairRegistration) -> None:
         """Store ``r`` under ``key``."""

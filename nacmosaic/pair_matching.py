@@ -16,6 +16,7 @@ import numpy as np
 from nacmosaic.frames import Frame
 from nacmosaic.grid import MosaicGrid
 from nacmosaic.match.base import Matches
+from nacmosaic.strip_pairs import estimate_pieces, is_strip_pair, refine_window_count
 from nacmosaic.transforms import apply, estimate, spread_points
 from nacmosaic.warp import Warped, warp_box, warp_to_grid, work_to_grid
 
@@ -58,6 +59,17 @@ class PairJob:
     box: tuple[int, int, int, int]
     matcher: object
     config: "RegistrationConfig"
+
+    @property
+    def strip(self) -> bool:
+        """Whether this is a strip pair (:mod:`nacmosaic.strip_pairs`): inliers by local fits."""
+        return is_strip_pair(self.frame_i, self.frame_j, self.config.along_track)
+
+    def estimate(self, p0: np.ndarray, p1: np.ndarray, threshold: float):
+        """Robust ``config.model`` fit (h, inliers): one transform, or local ones along a strip pair."""
+        if self.strip:
+            return estimate_pieces(p0, p1, self.config.model, threshold)
+        return estimate(p0, p1, self.config.model, threshold=threshold)
 
 
 @dataclass(frozen=True)
@@ -103,7 +115,7 @@ def _coarse_at(job: PairJob, dec: float, shadow_levels: tuple[float, float]) -> 
     a = warp_box(job.frame_i, job.grid, job.box, dec)
     b = warp_box(job.frame_j, job.grid, job.box, dec)
     both = a.valid & b.valid
-    if both.mean() < config.min_valid_fraction:
+    if not _enough_cover(job, a, b, both, config.min_valid_fraction):
         return CoarseFit(dec, empty=True)
     lit = both & (a.values > shadow_levels[0]) & (b.values > shadow_levels[1])
     means = (float(a.values[lit].mean()), float(b.values[lit].mean())) if lit.sum() > MIN_LIT_PIXELS else None
@@ -111,10 +123,20 @@ def _coarse_at(job: PairJob, dec: float, shadow_levels: tuple[float, float]) -> 
     origin = np.array(job.box[:2])
     p0, p1 = work_to_grid(m.points0, origin, dec), work_to_grid(m.points1, origin, dec)
     threshold = max(config.threshold * dec, config.threshold) * COARSE_THRESHOLD_FACTOR
-    h, inl = estimate(p0, p1, config.model, threshold=threshold)
+    h, inl = job.estimate(p0, p1, threshold)
     if h is not None and inl.sum() < max(config.min_inliers // COARSE_INLIER_DIVISOR, COARSE_MIN_INLIERS):
         h = None
     return CoarseFit(dec, h=h, inliers=inl, p0=p0, p1=p1, means=means, matches=len(m))
+
+
+def _enough_cover(job: PairJob, a: Warped, b: Warped, both: np.ndarray, fraction: float) -> bool:
+    """Whether the working images share enough to match. Under map georeferencing the frames must
+    overlap there (``fraction`` of the window valid in both); a frame placed by an index prior
+    (:mod:`nacmosaic.index_placement`) may sit hundreds of metres off, so its prior footprint
+    need not overlap the other's at all: each must then cover ``fraction`` of the window."""
+    if job.frame_i.placement is None and job.frame_j.placement is None:
+        return both.mean() >= fraction
+    return a.valid.mean() >= fraction and b.valid.mean() >= fraction
 
 
 def match_in_pieces(matcher, a: Warped, b: Warped, size: int) -> Matches:
@@ -143,7 +165,10 @@ def refine(job: PairJob, hc: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarra
     col0, row0, col1, row1 = job.box
     size = job.config.refine_size
     # No more windows than it takes to tile the overlap once.
-    n_windows = min(job.config.refine_windows, max(1, int(math.ceil((col1 - col0) * (row1 - row0) / size ** 2))))
+    if job.strip:  # windows along the whole overlap, however narrow (nacmosaic.strip_pairs)
+        n_windows = refine_window_count(job.box, job.config.refine_windows, size)
+    else:
+        n_windows = min(job.config.refine_windows, max(1, int(math.ceil((col1 - col0) * (row1 - row0) / size ** 2))))
     centres = anchors[spread_points(anchors, n_windows)] if len(anchors) else np.zeros((0, 2))
     out_i, out_j = [], []
     for cx, cy in centres:

@@ -3,7 +3,8 @@ with ``<out>.footprints.gpkg`` at the end of a build.
 
 The project loads the mosaic and the footprint layers by paths relative to itself (so the
 folder can move), names the mosaic CRS by its ``IAU_2015`` code where it is one (a GeoTIFF
-cannot carry the code, so QGIS would say "Unknown CRS"), measures planimetrically (the
+cannot carry the code, so QGIS would say "Unknown CRS"), trusts the layer extents it stores (so
+QGIS does not try to reach WGS 84 from the Moon on load), measures planimetrically (the
 project ellipsoid NONE: QGIS's parameter-built Moon ellipsoid gives wrong lengths), shows
 coordinates in map metres, and stretches the mosaic from a cumulative cut of its statistics so
 that dark polar ground shows. Map extents are (xmin, ymin, xmax, ymax) metres.
@@ -97,6 +98,7 @@ def write_qgis_project(path: Path, mosaic: Path, footprints: Path | None) -> Non
     root = ET.Element("qgis", projectname=mosaic.stem, version=QGIS_VERSION)
     sub(root, "homePath", path="")
     sub(root, "title", mosaic.stem)
+    trust_stored_extents(root)
     if crs is not None:
         spatialrefsys(sub(root, "projectCrs"), *crs)
     layers = [(MOSAIC_ID, mosaic.stem, _relative(mosaic, path), "gdal")]
@@ -121,6 +123,16 @@ def write_qgis_project(path: Path, mosaic: Path, footprints: Path | None) -> Non
     text = "<!DOCTYPE qgis PUBLIC 'http://mrcc.com/qgis.dtd' 'SYSTEM'>\n" + ET.tostring(root, encoding="unicode") + "\n"
     with atomic_output(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+
+
+def trust_stored_extents(root: ET.Element) -> None:
+    """Have QGIS take each layer's extent from the project instead of asking its data source:
+    otherwise QGIS derives every layer's WGS 84 extent on load, which cannot be done from a lunar
+    CRS and shows "No transform available between IAU_2015:... and EPSG:4326". The extents
+    written here are the mosaic's own, written with it. QGIS 3.22 reads ``<trust>``, QGIS 3.26
+    and later ``<projectFlags>``."""
+    sub(root, "trust", active="1")
+    sub(root, "projectFlags", set="TrustStoredLayerStatistics")
 
 
 def _relative(target: Path, project: Path) -> str:

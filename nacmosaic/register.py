@@ -17,10 +17,12 @@ import numpy as np
 
 from nacbase.errors import ParameterError
 from nacmosaic.adjust import Constraint, adjust, frame_normalisation
+from nacmosaic.alongtrack import check_mode
 from nacmosaic.frames import Frame
 from nacmosaic.grid import MosaicGrid
 from nacmosaic.match.coherence import CoherentMatcher
 from nacmosaic.pair_matching import CoarseFit, PairJob, coarse_fit, refine
+from nacmosaic.strip_pairs import local_rms, point_budget
 from nacmosaic.transforms import apply, check_model, estimate, rms, spread_points
 
 log = logging.getLogger(__name__)
@@ -68,6 +70,7 @@ class RegistrationConfig:
     min_short_side: int = 256
     max_work_pixels: int = 4_000_000
     dense_retry: bool = True
+    along_track: str = "auto"  # which frames are strips (nacmosaic.alongtrack): their pairs fit locally
 
     def validate(self) -> None:
         """Raise :class:`ParameterError` for a setting no registration can run with."""
@@ -76,6 +79,7 @@ class RegistrationConfig:
         check_model(self.model)
         if self.refine_passes < 1:
             raise ParameterError("refine_passes", f"{self.refine_passes}: must be at least 1")
+        check_mode(self.along_track)
         if self.min_inliers < 1:  # below 1 every pair would pass, even one with no match at all
             raise ParameterError("min_inliers", f"{self.min_inliers}: must be at least 1")
 
@@ -118,11 +122,15 @@ class PairVerdict:
 
 
 def accept_pair(h: np.ndarray, points_i: np.ndarray, points_j: np.ndarray, config: RegistrationConfig,
-                max_shift_px: float | None = None, shift_at: tuple[float, float] | None = None) -> PairVerdict:
+                max_shift_px: float | None = None, shift_at: tuple[float, float] | None = None,
+                strip: bool = False) -> PairVerdict:
     """Build's acceptance rule for the transform ``h`` (i -> j) and its inlier correspondences
     (N, 2 pixels): at least ``config.min_inliers`` of them, RMS residual at most ``config.max_rms``
-    pixels, and, with ``max_shift_px``, a shift of the point ``shift_at`` (x, y) no larger."""
-    n, err = len(points_i), rms(h, points_i, points_j)
+    pixels (for a ``strip`` pair, the residual of local fits along the overlap,
+    :func:`nacmosaic.strip_pairs.local_rms`), and, with ``max_shift_px``, a shift of the point
+    ``shift_at`` (x, y) no larger."""
+    n = len(points_i)
+    err = local_rms(points_i, points_j, config.model) if strip else rms(h, points_i, points_j)
     if n < config.min_inliers:
         return PairVerdict(False, f"too few inliers ({n} < {config.min_inliers})", err, short_of_inliers=True)
     if not err <= config.max_rms:
@@ -219,12 +227,13 @@ def _register_once(matcher, frame_i: Frame, frame_j: Frame, grid: MosaicGrid, wi
                                 **common)
     hf, inl_f, fi, fj = fine
     pi, pj = fi[inl_f], fj[inl_f]
-    verdict = accept_pair(hf, pi, pj, config, max_shift_px, ((col0 + col1) / 2, (row0 + row1) / 2))
+    verdict = accept_pair(hf, pi, pj, config, max_shift_px, ((col0 + col1) / 2, (row0 + row1) / 2), job.strip)
     common["matches"] = max(coarse.matches, len(fi))
     result = PairRegistration(i, j, verdict.accepted, verdict.reason, inliers=int(inl_f.sum()), rms=verdict.rms,
                               h=hf, points_i=pi, points_j=pj, short_of_inliers=verdict.short_of_inliers, **common)
-    if len(pi) > config.max_points:
-        keep = spread_points(pi, config.max_points)
+    budget = point_budget(box, config.max_points, config.refine_size) if job.strip else config.max_points
+    if len(pi) > budget:
+        keep = spread_points(pi, budget)
         result.points_i, result.points_j = pi[keep], pj[keep]
     return result
 
@@ -240,7 +249,7 @@ def _fine_fit(job: PairJob, coarse: CoarseFit):
         fi, fj = p0, p1
     if len(fi) < config.min_inliers:
         fi, fj = p0[inl], p1[inl]
-    hf, inl_f = estimate(fi, fj, config.model, threshold=config.threshold)
+    hf, inl_f = job.estimate(fi, fj, config.threshold)
     if hf is None:
         return None
     # The fine stage pulls each match toward its coarse cell by a share of the residual offset, so
@@ -250,7 +259,7 @@ def _fine_fit(job: PairJob, coarse: CoarseFit):
         gi, gj = refine(job, hf, fi[inl_f])
         if len(gi) < config.min_inliers:
             break
-        h2, inl2 = estimate(gi, gj, config.model, threshold=config.threshold)
+        h2, inl2 = job.estimate(gi, gj, config.threshold)
         if h2 is None:
             break
         hf, inl_f, fi, fj = h2, inl2, gi, gj

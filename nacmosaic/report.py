@@ -108,8 +108,11 @@ class BuildRecord:
     results: list[PairRegistration] = field(default_factory=list)
     solution: "Solution | None" = None
     gains: np.ndarray | None = None
+    units: object = None  # nacmosaic.units.UnitScales: the mosaic's units and each group's factor
     mosaic: "WrittenMosaic | None" = None
     match_pictures: int = 0
+    displacement_plots: list = field(default_factory=list)  # pictures of the strips' displacements
+    dem_ties: object = None  # --dem: the frames' ties to the ground (nacmosaic.dem_tie.DemTies)
 
 
 def build_report(record: BuildRecord, seconds: float) -> dict:
@@ -123,13 +126,27 @@ def build_report(record: BuildRecord, seconds: float) -> dict:
                   res_m=out_grid.res, offset_in_working_grid=list(record.mosaic.offset)),
         matcher=record.matcher_name, matcher_fallback=record.matcher_fallback, model=config.registration.model, blend=config.compose.blend,
         tone=config.tone, search_margin_m=config.search_margin_m,
+        index=None if config.index is None else dict(
+            table=str(config.index), label=None if config.index_label is None else str(config.index_label)),
         groups=[[frames[k].name for k in g] for g in solution.groups],
         anchors=[frames[k].name for k in solution.anchors],
         excluded=[frames[k].name for k in record.excluded],
         adjustment=solution.message, frames=[_frame_row(record, k) for k in range(len(record.inputs))],
         pairs=[_pair_row(record, r) for r in record.results], compose=record.mosaic.counts,
-        match_pictures=record.match_pictures, seconds=seconds,
+        units=None if record.units is None else record.units.record(record.frames),
+        match_pictures=record.match_pictures, seconds=seconds, dem=_dem_section(record),
+        along_track=dict(mode=config.registration.along_track, knot_spacing_lines=config.knot_spacing_lines,
+                         plots=[str(p) for p in record.displacement_plots]),
     )
+
+
+def _dem_section(record: BuildRecord) -> dict | None:
+    """``--dem``: the DEM, the ground RMS and each frame's tie (:func:`nacmosaic.dem_tie.tie_report`)."""
+    if record.dem_ties is None:
+        return None
+    from nacmosaic.dem_tie import tie_report
+
+    return tie_report(record, record.dem_ties)
 
 
 def _frame_row(record: BuildRecord, k: int) -> dict:
@@ -137,7 +154,7 @@ def _frame_row(record: BuildRecord, k: int) -> dict:
     f, grid, solution = record.frames[k], record.grid, record.solution
     row = dict(file=str(f.path), name=f.name, width=f.width, height=f.height, dtype=f.dtype,
                georeferenced=f.georeferenced, input_transform=list(f.transform)[:6],
-               sun=None if f.sun is None else asdict(f.sun))
+               sun=None if f.sun is None else asdict(f.sun), prior=_prior(f, record.config.search_margin_m))
     h = solution.transforms[k]
     if h is None:
         row.update(status="excluded", reason="overlaps no other frame")
@@ -153,7 +170,25 @@ def _frame_row(record: BuildRecord, k: int) -> dict:
                shift_px=dict(x=shift_m[0] / f.pixel_size, y=-shift_m[1] / f.pixel_size,
                              total=total_m / f.pixel_size),
                gain=float(record.gains[k]), stats=asdict(record.stats[k]))
+    if f.placement is not None:  # the total move from the index prior, re-seating included
+        from nacmosaic.index_reseat import moved_from_prior_m
+
+        row["prior"]["moved_m"] = moved_from_prior_m(f, grid, h)
+    disp = solution.displacements[k] if k < len(solution.displacements) else None
+    if disp is not None:  # a strip: its displacement along track, grid pixels, added to the correction
+        row.update(along_track=disp.curve())
     return row
+
+
+def _prior(f: Frame, margin_m: float) -> dict:
+    """Where the frame's input placement came from, its expected error and the search margin it
+    got (metres); ``shift_m`` is how far registration moved it from there."""
+    p = f.placement
+    if p is None:
+        return dict(source="georeferencing" if f.georeferenced else "first frame's pixel frame",
+                    error_m=None, search_margin_m=margin_m)
+    return dict(source=p.source, error_m=p.error_m, search_margin_m=max(p.margin_m, margin_m),
+                reseat_grid_px=None if p.reseat_grid_px is None else np.asarray(p.reseat_grid_px).tolist())
 
 
 def _pair_row(record: BuildRecord, r: PairRegistration) -> dict:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nacmosaic.alongtrack import DisplacedPull
 from nacmosaic.frames import Frame, read_window
 from nacmosaic.grid import MosaicGrid, grid_to_frame
 
@@ -54,12 +55,18 @@ def warp_to_grid(frame: Frame, grid: MosaicGrid, col0: int, row0: int, width: in
     The window starts at whole grid pixel (``col0``, ``row0``) and has ``width`` x ``height``
     output pixels of ``decimation`` grid pixels each. ``pull`` (3x3) maps a grid pixel to the grid
     position, under the frame's input georeferencing, whose content should appear there
-    (the inverse of the frame's correction); None = identity.
+    (the inverse of the frame's correction); None = identity; a
+    :class:`nacmosaic.alongtrack.DisplacedPull` also undoes the frame's along-track displacement
+    (still one sampling of the frame).
     """
     d = float(decimation)
     xs = work_to_grid(np.arange(width, dtype=np.float64), col0, d)
     ys = work_to_grid(np.arange(height, dtype=np.float64), row0, d)
     gx, gy = np.meshgrid(xs, ys)
+    if isinstance(pull, DisplacedPull):
+        sx, sy = pull.source(frame, grid, gx, gy)
+        values, valid = read_window(frame, sx, sy)
+        return Warped(values, valid, sx, sy)
     if pull is not None and not np.allclose(pull, np.eye(3)):
         gx, gy = _project(pull, gx, gy)
     sx, sy = grid_to_frame(frame, grid, gx, gy)

@@ -183,6 +183,7 @@ def assert_one_line_error(result, needle: str) -> str:
     assert result.exit_code == 1, result.output
     assert len(lines) == 1 and lines[0].startswith("Error: "), result.stderr
     assert needle in lines[0], lines[0]
+    assert "See previous exception" not in lines[0]  # GDAL's wrapper, naming an exception never shown
     return lines[0]
 
 
@@ -368,20 +369,36 @@ def test_read_only_output_folder_is_refused_before_any_work(command, inputs, rea
     assert snapshot(tmp_path) == before
 
 
-def test_full_disk_is_one_line_naming_the_file_and_leaves_no_scratch(inputs, tmp_path):
+#: tmpfs sizes at which the two-frame build's disk fills while writing a side output (the
+#: GeoPackage or the report), the COG, and the working file
+FULL_DISK_SIZES = {"side-output": "256k", "cog": "64k", "scratch": "48k"}
+
+
+@pytest.mark.parametrize("stage", list(FULL_DISK_SIZES))
+def test_full_disk_is_one_line_naming_the_file_and_leaves_no_scratch(stage, inputs, tmp_path):
     full = tmp_path / "full"
-    if not _mount_tmpfs(full, "size=256k"):
+    if not _mount_tmpfs(full, f"size={FULL_DISK_SIZES[stage]}"):
         pytest.skip("cannot mount a small tmpfs here (needs root and mount)")
     try:
         out = full / "m.tif"
-        result = runner.invoke(app, ["build", *map(str, inputs), "--matcher", "sift", "-o", str(out)])
-        lines = [line for line in result.stderr.splitlines() if line.strip()]
-        assert result.exit_code == 1 and "Traceback" not in result.output, result.output
-        # GDAL's own lines ("_tiffWriteProc: No space left on device.") may come before the error line
+        # a real process: libtiff would print straight to file descriptor 2, which CliRunner never sees
+        proc = subprocess.run([sys.executable, "-m", "nacmosaic.cli", "build", *map(str, inputs), "--matcher",
+                               "sift", "-o", str(out)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+        # besides the build's own log records, one line: libtiff's "_tiffWriteProc: No space left on
+        # device." (once per failed block) and GDAL's "Write failed" no longer reach the terminal
+        lines = [line for line in proc.stderr.splitlines()
+                 if line.strip() and not line.startswith(("INFO ", "WARNING "))]
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert len(lines) == 1 and "See previous exception" not in lines[0], lines
         # the mosaic or a side output, whichever filled the disk; what was written is complete
-        assert lines[-1].startswith(f"Error: no space left on device writing {full / 'm.'}"), lines
-        assert lines[-1].endswith("MB free")
+        assert lines[0].startswith(f"Error: no space left on device writing {full / 'm.'}"), lines
+        assert lines[0].endswith(" MB free)")
         assert not leftovers(full)
+        if out.exists():  # complete, never a COG whose blocks a full disk cut short
+            with rasterio.open(out) as ds:
+                assert ds.read(1).shape == (ds.height, ds.width)
+                assert all(ds.read(1, out_shape=(max(ds.height // f, 1), max(ds.width // f, 1))).size
+                           for f in ds.overviews(1))
     finally:
         subprocess.run(["umount", str(full)], check=True)
 
@@ -493,5 +510,224 @@ def test_a_mosaic_over_the_size_threshold_is_announced_before_compositing(inputs
     report = json.loads((tmp_path / "m.report.json").read_text())
     warning = next(line for line in result.stderr.splitlines() if "the mosaic is" in line)
     assert warning.startswith("WARNING") and size in warning
-    assert f"of {report['compose']['tiles']} tiles lie inside a frame's bounds" in warning
+    assert f"{report['compose']['tiles_composed']} of {report['compose']['tiles']} tiles hold frame data" in warning
     assert "GB of disk" in warning
+
+
+# ---------------------------------------------------------------------------------------------
+# match: inputs with nothing to match, per-file bands, an interrupted match
+
+
+def _single_band_like(src: Path, dst: Path, data: np.ndarray, **extra) -> Path:
+    with rasterio.open(src) as ds:
+        profile = ds.profile
+    profile.update(dtype=data.dtype.name, count=data.shape[0] if data.ndim == 3 else 1, **extra)
+    with rasterio.open(dst, "w", **profile) as ds:
+        ds.write(data if data.ndim == 3 else data[None])
+    return dst
+
+
+def _match_case(name: str, root: Path, frames: list[Path]) -> tuple[list, str]:
+    """(match arguments, the text the error line must hold) of each refused match case."""
+    a, b = frames
+    shape = (SCENE.frame_height, SCENE.frame_width)
+    out = ["-o", root / "m.csv", "--matcher", "sift"]
+    if name == "all-black":
+        return [a, _single_band_like(a, root / "black.tif", np.zeros(shape, np.uint8)), *out], \
+            "black.tif: band 1 holds one value (0) in every valid pixel: nothing to match"
+    if name == "all-nan":
+        return [a, _single_band_like(a, root / "nan.tif", np.full(shape, np.nan, np.float32)), *out], \
+            "nan.tif: band 1 holds only nodata or NaN: nothing to match"
+    if name == "all-nan-nodata":
+        nan = _single_band_like(a, root / "nan_nd.tif", np.full(shape, np.nan, np.float32), nodata=float("nan"))
+        return [a, nan, *out], "nan_nd.tif: band 1 holds only nodata or NaN"
+    if name == "all-nodata":
+        return [_single_band_like(a, root / "nd.tif", np.zeros(shape, np.uint8), nodata=0), b, *out], \
+            "nd.tif: band 1 holds only nodata or NaN"
+    if name in ("band-zero", "band-three-parts", "band-words"):
+        text = {"band-zero": "0", "band-three-parts": "1,1,1", "band-words": "one"}[name]
+        return [a, b, *out, "--band", text], f"--band {text!r}: expected N (both files) or N,M (one per file)"
+    if name == "band-missing-in-second":
+        return [a, b, *out, "--band", "1,2"], f"{b}: --band 2 does not exist (the file has 1 band(s))"
+    raise KeyError(name)
+
+
+MATCH_CASES = ["all-black", "all-nan", "all-nan-nodata", "all-nodata", "band-zero", "band-three-parts",
+               "band-words", "band-missing-in-second"]
+
+
+@pytest.mark.parametrize("name", MATCH_CASES)
+def test_match_input_with_nothing_to_match_is_refused_cleanly(name, inputs, tmp_path):
+    args, needle = _match_case(name, tmp_path, inputs)
+    before = snapshot(tmp_path)
+    result = runner.invoke(app, ["match", *map(str, args)])
+    assert_one_line_error(result, needle)
+    assert snapshot(tmp_path) == before
+
+
+def test_match_takes_one_band_per_file(inputs, tmp_path):
+    a, b = inputs
+    with rasterio.open(b) as ds:
+        pixels = ds.read(1)
+    # the second file holds b's picture in its band 2 only (band 1 is noise)
+    noise = np.random.default_rng(1).integers(0, 255, pixels.shape).astype(pixels.dtype)
+    two = _single_band_like(b, tmp_path / "two.tif", np.stack([noise, pixels]))
+    for band in ("1,2", ",2"):
+        out = tmp_path / f"m{band.replace(',', '_')}.csv"
+        result = runner.invoke(app, ["match", str(a), str(two), "-o", str(out), "--matcher", "sift", "--band", band])
+        assert result.exit_code == 0, result.output
+        assert len(out.read_text().splitlines()) > 20  # header + matches between a and b's picture
+    result = runner.invoke(app, ["match", str(a), str(a), "-o", str(tmp_path / "same.csv"), "--matcher", "sift",
+                                 "--band", "1"])  # the old form: one band for both files
+    assert result.exit_code == 0, result.output
+
+
+def test_an_interrupted_match_exits_130_with_one_line_and_writes_nothing(inputs, tmp_path, monkeypatch):
+    from nacmosaic.match import files
+
+    def interrupted(*args, **kwargs):  # Ctrl-C arriving while the CSV is written
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(files, "write_matches_csv", interrupted)
+    before = snapshot(tmp_path)
+    result = runner.invoke(app, ["match", *map(str, inputs), "-o", str(tmp_path / "m.csv"), "--matcher", "sift"])
+    lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith("INFO")]
+    assert result.exit_code == 130 and "Traceback" not in result.output, result.output
+    assert lines == ["interrupted: nothing was written; run the same command again to match"]
+    assert snapshot(tmp_path) == before
+
+
+def test_match_on_a_full_disk_is_one_line(inputs, tmp_path):
+    full = tmp_path / "full"
+    if not _mount_tmpfs(full, "size=64k"):
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount)")
+    try:
+        fd = os.open(full / "filler", os.O_WRONLY | os.O_CREAT)
+        try:  # fill the disk to its last byte
+            while os.write(fd, b"\0" * 512):
+                pass
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+        result = runner.invoke(app, ["match", *map(str, inputs), "-o", str(full / "m.csv"), "--matcher", "sift"])
+        lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith("INFO")]
+        assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+        assert len(lines) == 1 and lines[0].startswith(f"Error: no space left on device writing {full / 'm.csv'} ("), lines
+        assert lines[0].endswith(" MB free)") and sorted(p.name for p in full.iterdir()) == ["filler"]
+    finally:
+        subprocess.run(["umount", str(full)], check=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# build: a frame too small to register, --fresh, a header far larger than its data
+
+
+def _cut_out(src: Path, dst: Path, window) -> Path:
+    """``window`` of ``src`` as a georeferenced frame of its own: a frame inside another."""
+    with rasterio.open(src) as ds:
+        profile, data = ds.profile, ds.read(1, window=window)
+        transform = ds.transform @ Affine.translation(window.col_off, window.row_off)
+    profile.update(width=window.width, height=window.height, transform=transform, tiled=False)
+    profile.pop("blockxsize", None), profile.pop("blockysize", None)
+    with rasterio.open(dst, "w", **profile) as ds:
+        ds.write(data, 1)
+    return dst
+
+
+def test_a_five_pixel_frame_inside_another_is_named_too_small_to_register(inputs, tmp_path):
+    from rasterio.windows import Window
+
+    tiny = _cut_out(inputs[0], tmp_path / "tiny.tif", Window(60, 100, 5, 5))
+    out = tmp_path / "m.tif"
+    result = runner.invoke(app, ["build", *map(str, inputs), str(tiny), "--matcher", "sift", "-o", str(out)])
+    assert result.exit_code == 3, result.output
+    assert "no common valid pixels" not in result.stderr
+    assert ("tiny.tif is 5 x 5 px in the mosaic grid: too small to register (a pair needs at least 16 x 16 px "
+            "of common ground)") in result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (f"{out}: written, but 1 of 3 frames were not registered: "
+                                                      "tiny.tif (exit 3)")
+
+
+def test_fresh_clears_the_pair_cache_and_overwrite_keeps_it(inputs, tmp_path):
+    out = tmp_path / "m.tif"
+    base = ["build", *map(str, inputs), "--matcher", "sift", "-o", str(out)]
+    assert runner.invoke(app, base).exit_code == 0
+    again = runner.invoke(app, [*base, "--overwrite"])
+    assert again.exit_code == 0 and "(cached)" in again.stderr  # same inputs, model and settings
+    first_bytes = out.read_bytes()
+    fresh = runner.invoke(app, [*base, "--overwrite", "--fresh"])
+    assert fresh.exit_code == 0, fresh.output
+    assert "(cached)" not in fresh.stderr
+    assert f"--fresh: 1 cached pair result(s) removed from {out}.work/pairs" in fresh.stderr
+    assert out.read_bytes() == first_bytes  # registering again gives the same mosaic
+    assert len(list((tmp_path / "m.tif.work" / "pairs").glob("*.npz"))) == 1  # stored again
+
+
+def test_a_header_far_larger_than_its_data_composes_only_the_data(inputs, tmp_path):
+    """A frame claiming 6000 x 6000 px with pixels only in its top-left corner (a sparse GeoTIFF:
+    the rest is never stored): only the tiles its data reaches are composed."""
+    from rasterio.windows import Window
+
+    big = tmp_path / "big.tif"
+    with rasterio.open(inputs[0]) as ds:
+        profile, data = ds.profile, ds.read(1)
+    profile.update(width=6000, height=6000, nodata=0, SPARSE_OK=True)
+    with rasterio.open(big, "w", **profile) as ds:
+        ds.write(np.maximum(data, 1), 1, window=Window(0, 0, data.shape[1], data.shape[0]))
+    out = tmp_path / "m.tif"
+    result = runner.invoke(app, ["build", str(big), "--matcher", "sift", "--tile", "512", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    counts = json.loads((tmp_path / "m.report.json").read_text())["compose"]
+    assert counts["tiles"] == 12 * 12 and counts["tiles_composed"] == 1 and counts["tiles_with_data"] == 1
+    with rasterio.open(out) as ds:
+        assert ds.shape == (6000, 6000)
+        corner = ds.read(1, window=Window(0, 0, data.shape[1], data.shape[0]))
+    assert np.array_equal(corner, np.maximum(data, 1)) and not leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("kind", ["uint16", "float32"])
+def test_frames_in_other_units_are_not_taken_for_shadow(kind, inputs, tmp_path):
+    """A 16-bit (x200) or float I/F (/255) copy of one frame beside an 8-bit one: the all-shadow
+    check compares each frame only with frames of its own units, so neither is refused."""
+    a, b = inputs
+    with rasterio.open(a) as ds:
+        pixels = ds.read(1).astype(np.float64)
+    scaled = (pixels * 200).astype(np.uint16) if kind == "uint16" else (pixels / 255).astype(np.float32)
+    other = _single_band_like(a, tmp_path / f"a_{kind}.tif", scaled)
+    result = runner.invoke(app, ["build", str(other), str(b), "--matcher", "sift", "-o", str(tmp_path / "m.tif")])
+    assert result.exit_code == 0, result.output
+    assert "2/2 frames registered" in result.stdout
+    assert f"the frames come in different units (1 in {kind} DN, 1 in uint8 DN)" in result.stderr
+    with rasterio.open(tmp_path / "m.tif") as ds:
+        assert ds.dtypes[0] == "float32"  # a type that holds both
+        mosaic = ds.read(1, masked=True).compressed()
+    # one scale: the 8-bit frame is brought into the other's units (the anchor's) by its range ratio
+    units = json.loads((tmp_path / "m.report.json").read_text())["units"]
+    assert units["units"] == f"{kind} DN" and units["reference_frame"] == other.name
+    (group,) = units["scaled"].values()
+    assert group["frames"] == [b.name]
+    assert group["factor"] == pytest.approx(200 if kind == "uint16" else 1 / 255, rel=0.1)
+    gains = {f["name"]: f["gain"] for f in json.loads((tmp_path / "m.report.json").read_text())["frames"]}
+    assert gains == {other.name: 1.0, b.name: group["factor"]}  # what compositing multiplies by
+    assert mosaic.max() <= scaled.max() * 1.5  # no 8-bit values left unscaled beside I/F, no overshoot
+
+
+def test_a_frame_without_georeferencing_listed_first_leaves_the_mosaic_its_crs(inputs, tmp_path):
+    a, b = inputs
+    with rasterio.open(b) as ds:
+        data, tags = ds.read(1), ds.tags()
+    bare = tmp_path / "bare_B.tif"
+    with rasterio.open(bare, "w", driver="GTiff", width=data.shape[1], height=data.shape[0], count=1,
+                       dtype="uint8") as ds:
+        ds.write(data, 1)
+        ds.update_tags(**tags)
+    out = tmp_path / "m.tif"
+    result = runner.invoke(app, ["build", str(bare), str(a), "--matcher", "sift", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    with rasterio.open(out) as ds, rasterio.open(a) as ref:
+        assert ds.crs == ref.crs
+    # anchored to the georeferenced frame: it stays where its georeferencing puts it
+    rows = {f["name"]: f for f in json.loads((tmp_path / "m.report.json").read_text())["frames"]}
+    assert abs(rows[a.name]["shift_px"]["x"]) < 0.5 and abs(rows[a.name]["shift_px"]["y"]) < 0.5
+    assert rows[bare.name]["status"] == "registered"

@@ -157,7 +157,7 @@ def test_band_choice_and_errors(patch_model, tmp_path):
     assert result.exit_code == 1 and "--band 3 does not exist (the file has 1 band(s))" in lines[-1]
     result, _ = run("match", three, one, "-o", tmp_path / "x.csv", "--matcher", "sift", "--band", 1)
     assert result.exit_code == 0, result.output
-    tiny = write_tif(tmp_path / "tiny.tif", np.ones((5, 40), np.uint8))
+    tiny = write_tif(tmp_path / "tiny.tif", np.arange(200, dtype=np.uint8).reshape(5, 40))
     result, lines = run("match", one, tiny, "-o", tmp_path / "y.csv", "--model", patch_model)
     assert result.exit_code == 1 and "smaller than the model's stride" in lines[-1] and len(lines) == 1
     assert "tiny.tif: image of 40x5 pixels" in lines[-1]  # named by file, not as the matcher's image1

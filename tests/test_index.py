@@ -12,7 +12,7 @@ from affine import Affine
 
 from nacbase.errors import InputError, ParameterError
 from nacbase.rasters import open_raster
-from nacmosaic.frames import open_frame, open_frames
+from nacmosaic.frames import open_frames
 from nacmosaic.index_sun import sun_from_row, with_index_sun
 from nacmosaic.products import cumindex
 from nacmosaic.products.cumindex import find_rows, index_product_id, label_beside, read_layout

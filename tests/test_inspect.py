@@ -39,13 +39,15 @@ def test_inspect_real_products_with_an_index(tmp_path):
     by_name = {Path(r.file).name: r for r in inspect_files([edr, cube, wac], index=index)}
     e = by_name["nacl.img"]
     assert (e.product_id, e.kind, e.units, e.lines, e.samples, e.summing) == ("M114145549LE", "EDR", "DN", 10, 5064, 1)
-    assert (e.in_index, e.placement, e.sun_source, e.action) == (True, "index footprint", "index", WARN)
+    # the fixture is cut to 10 lines: the row's corners do not describe it, so build refuses it
+    assert (e.in_index, e.placement, e.sun_source, e.action) == (True, "none", "index", REFUSE)
     # the row's SUB_SOLAR_AZIMUTH 181.14 - NORTH_AZIMUTH 354.26, turned into the WAC cube's grid
     # (the first CRS of the inputs: equirectangular, where true north is grid up)
     assert e.sun_azimuth_deg == 186.88 and e.sun_elevation_deg == -0.01
-    assert any("index row says 52224 x 2532" in n for n in e.notes)  # the fixture is cut to 10 lines
+    assert "index row M114145549LE says 52224 x 2532 (lines x samples) but the file holds 10 x 5064" in e.notes[0]
     c = by_name[cube.name]
     assert (c.kind, c.units, c.placement, c.in_index, c.sun_azimuth_deg) == ("ISIS level 1", "I/F", "none", False, None)
+    assert c.action == REFUSE and "not in the index: build --index leaves it out" in c.notes[0]
     w = by_name[wac.name]
     assert (w.kind, w.placement, w.action) == ("ISIS level 2", "CRS", WARN)
     assert any("not an LROC NAC product" in n for n in w.notes)

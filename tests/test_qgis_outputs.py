@@ -153,6 +153,9 @@ def test_project_names_the_iau_crs_and_measures_planimetrically(built):
         assert ml.findtext("srs/spatialrefsys/authid") == LUNAR
     assert project.findtext("properties/Measure/Ellipsoid") == "NONE"
     assert project.findtext("properties/Measurement/DistanceUnits") == "meters"
+    # stored extents trusted (3.22: <trust>, 3.26+: <projectFlags>): no WGS 84 extent is derived on load
+    assert project.find("trust").get("active") == "1"
+    assert project.find("projectFlags").get("set") == "TrustStoredLayerStatistics"
 
 
 def test_project_stretches_the_mosaic_by_a_cumulative_cut(built):
@@ -229,6 +232,8 @@ def test_qgis_opens_the_project(built):
     assert done.returncode == 0, done.stderr[-2000:]
     got = json.loads(done.stdout.strip().splitlines()[-1])
     assert got["read"] and got["crs"] == LUNAR and got["ellipsoid"] == "NONE"
+    # loading asks for no transform to EPSG:4326 (the red "No transform available" bar in the desktop)
+    assert not [m for m in got["messages"] if "EPSG:4326" in m], got["messages"]
     assert got["measured_m"] == pytest.approx(1000.0, abs=1e-6)  # planimetric, not the 2426 km of the ellipsoid
     assert got["tree"] == ["frames", "pairs", "m"]
     layers = {v["name"]: v for v in got["layers"].values()}

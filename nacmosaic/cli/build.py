@@ -26,8 +26,17 @@ def build_cmd(
                                           help="Georeferencing uncertainty in metres: footprints are grown by it."),
     matcher: Optional[str] = typer.Option(None, help="sift, loftr or onnx:PATH (default: loftr if installed, else sift)."),
     model: str = typer.Option("homography", help="translation, similarity, affine or homography."),
+    along_track: str = typer.Option("auto", "--along-track", help="auto, on or off: add to each frame's "
+                                    "--model transform a smooth displacement along its lines (pointing drift "
+                                    "of a pushbroom strip); auto = frames at least 3 times longer than wide."),
+    # 512 = nacmosaic.alongtrack.DEFAULT_KNOT_SPACING_LINES (not imported here: the CLI starts light)
+    knot_spacing: float = typer.Option(512.0, "--knot-spacing", help="Lines between the along-track "
+                                       "spline's knots (it follows periods above about 4 of them)."),
     anchor: Optional[str] = typer.Option(None, help="Frame kept fixed (file name or index; default best-connected)."),
     reference: Optional[Path] = typer.Option(None, help="Georeferenced basemap the mosaic is tied to."),
+    dem: Optional[Path] = typer.Option(None, "--dem", help="DEM (any raster GDAL reads, any lunar CRS, heights in "
+                                       "metres): each frame with a known sun is registered to a render of it "
+                                       "under that sun, tying the mosaic to the ground."),
     require_connected: bool = typer.Option(False, "--require-connected",
                                            help="Fail unless every frame registers into one group."),
     blend: str = typer.Option("multiband", help="multiband, feather or none."),
@@ -35,7 +44,9 @@ def build_cmd(
     sun_csv: Optional[Path] = typer.Option(None, "--sun",
                                            help="CSV file,azimuth_deg,elevation_deg (wins over the index and labels)."),
     index: Optional[Path] = typer.Option(None, "--index", help="LROC cumulative index CUMINDEX.TAB (or a subset "
-                                         "of its rows): sun geometry for every frame found by product id."),
+                                         "of its rows): sun geometry for every frame found by product id, "
+                                         "and a placement prior (search margin >= 500 m) for frames with no "
+                                         "map georeferencing (EDR, CDR, ISIS level 1)."),
     index_label: Optional[Path] = typer.Option(None, "--index-label",
                                                help="The index's PDS3 label (default: the .LBL beside it)."),
     matches_dir: Optional[Path] = typer.Option(None, "--matches-dir", help="Write one match picture per pair here."),
@@ -49,7 +60,11 @@ def build_cmd(
                                      f"{_DENSE.grid_shifts} half-cell shifts, two-way, filtered (as match "
                                      f"--grid-shifts {_DENSE.grid_shifts} --two-way-fine --max-fine-std "
                                      f"{_DENSE.max_fine_std:g})."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output and its side "
+                                   "outputs. Pair results cached in <out>.work/pairs are kept (they are "
+                                   "keyed on the inputs, the model's checksum and the settings)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Register every pair again: clear the pair cache in "
+                               "<out>.work/pairs first."),
     workers: int = typer.Option(1, "--workers", help="Register pairs and compose tiles in this many worker "
                                 "processes on this machine (a local Dask cluster; 1 = this process only)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run those tasks on the running Dask "
@@ -73,12 +88,13 @@ def build_cmd(
     # BuildConfig.validate checks every option (tile and working_size too); its ParameterError
     # names the parameter, which the CLI words as the flag: keep the parameter names equal
     config = BuildConfig(
-        crs=crs, res=res, search_margin_m=search_margin_m, matcher=matcher, anchor=anchor, reference=reference,
+        crs=crs, res=res, search_margin_m=search_margin_m, matcher=matcher, anchor=anchor, reference=reference, dem=dem,
         require_connected=require_connected, tone=tone, sun_csv=sun_csv, index=index, index_label=index_label,
-        matches_dir=matches_dir, overwrite=overwrite, workers=workers, scheduler=scheduler,
+        matches_dir=matches_dir, overwrite=overwrite, fresh=fresh, workers=workers, scheduler=scheduler,
+        knot_spacing_lines=knot_spacing,
         registration=replace(RegistrationConfig(), model=model, working_size=working_size,
                              min_inliers=min_inliers, refine_passes=refine_passes,
-                             dense_retry=dense_retry),
+                             dense_retry=dense_retry, along_track=along_track),
         compose=replace(ComposeConfig(), blend=blend, tile=tile),
     )
     _run(frames, output, config)
@@ -87,8 +103,10 @@ def build_cmd(
 def _run(frames: List[Path], output: Path, config) -> None:
     """Run the build, print its result line, and exit 3 (frames left unregistered) or 130
     (interrupted) where the help says so."""
+    from nacbase.gdal_messages import quiet_libtiff_terminal
     from nacmosaic.build import build_mosaic
 
+    quiet_libtiff_terminal()  # a full disk is said in one line, not once per failed block too
     try:
         report = build_mosaic(frames, output, config)
     except KeyboardInterrupt:

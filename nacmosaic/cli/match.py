@@ -9,13 +9,16 @@ from typing import Optional
 
 import typer
 
-from nacbase.errors import InputError
+from nacbase.errors import InputError, ParameterError
 from nacmosaic.match.options import (
     DEFAULT_MAX_FINE_STD,
     DEFAULT_MAX_SIZE,
     DENSE_GRID_SHIFTS,
     DENSE_MAX_FINE_STD,
 )
+
+#: exit code after Ctrl-C (128 + SIGINT), as build's
+EXIT_INTERRUPTED = 130
 
 
 def _parse_point(text: str) -> tuple[float, float]:
@@ -24,6 +27,30 @@ def _parse_point(text: str) -> tuple[float, float]:
     except ValueError:
         raise InputError(f"--point {text!r}: expected X,Y in pixels (e.g. 320,240)") from None
     return x, y
+
+
+def parse_bands(text: str | None) -> int | tuple[int | None, int | None] | None:
+    """``--band``: ``N`` (both files), ``N,M`` (one per file) or ``,M`` / ``N,`` (one file's band,
+    the other file's default choice); 1-based."""
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        if len(parts) == 1:
+            return _band_number(parts[0])
+        if len(parts) == 2 and any(parts):
+            return tuple(_band_number(p) if p else None for p in parts)
+    except ValueError:
+        pass
+    raise ParameterError("band", f"{text!r}: expected N (both files) or N,M (one per file), "
+                         "1-based band numbers")
+
+
+def _band_number(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise ValueError(text)
+    return n
 
 
 def match_cmd(
@@ -35,7 +62,8 @@ def match_cmd(
     model: Optional[Path] = typer.Option(None, "--model", help="Exported LoFTR model (manifest .json or "
                                          "its .onnx graph) instead of the bundled one."),
     max_size: int = typer.Option(DEFAULT_MAX_SIZE, "--max-size", help="Longest working side in pixels."),
-    band: Optional[int] = typer.Option(None, "--band", help="Band to match (1-based) for multi-band files."),
+    band: Optional[str] = typer.Option(None, "--band", help="Band to match (1-based) for multi-band files: "
+                                       "N for both, N,M for one per file (,M: the second file's only)."),
     threshold: Optional[float] = typer.Option(None, "--threshold", help="LoFTR coarse confidence threshold."),
     two_way_fine: bool = typer.Option(False, "--two-way-fine", help="LoFTR: refine each match both ways and "
                                       "average the two by inverse variance (lower random error per match, "
@@ -56,11 +84,19 @@ def match_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
 ) -> None:
     """Match two images and write their correspondences as CSV."""
+    from nacbase.gdal_messages import quiet_libtiff_terminal
     from nacmosaic.match.files import match_files
 
-    match_files(image0, image1, output, matcher=matcher, model=model, max_size=max_size, band=band,
-                plot=plot, overwrite=overwrite, threshold=threshold, two_way_fine=two_way_fine,
-                max_fine_std=max_fine_std, coherent=coherent, grid_shifts=grid_shifts)
+    bands = parse_bands(band)
+    quiet_libtiff_terminal()  # a full disk is said in one line, not once per failed block too
+    try:
+        match_files(image0, image1, output, matcher=matcher, model=model, max_size=max_size, band=bands,
+                    plot=plot, overwrite=overwrite, threshold=threshold, two_way_fine=two_way_fine,
+                    max_fine_std=max_fine_std, coherent=coherent, grid_shifts=grid_shifts)
+    except KeyboardInterrupt:
+        # outputs are written atomically: an interrupted match leaves none; it keeps no partial work
+        typer.echo("interrupted: nothing was written; run the same command again to match", err=True)
+        raise typer.Exit(EXIT_INTERRUPTED) from None
 
 
 def explain_cmd(

@@ -6,7 +6,10 @@ centre of the top-left pixel, x = column.
 
 Band choice: a single-band file uses band 1; a multi-band file needs ``band`` (1-based), except an
 RGB / RGBA image (e.g. a colour PNG), which is converted to luminance (0.299 R + 0.587 G + 0.114 B).
-Nodata (the file's nodata value or mask) is passed to the matcher as invalid pixels.
+Each file may have its own band (``band=(1, 2)``).
+Nodata (the file's nodata value or mask) and non-finite values (NaN, inf) are passed to the matcher
+as invalid pixels; a file with no valid pixel, or whose valid pixels all hold one value (all
+black), is an error: there is nothing to match.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import logging
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -36,13 +40,15 @@ MIN_READ_SIZE = 8
 @dataclass(frozen=True)
 class RasterImage:
     """One band read from a raster, possibly decimated. ``scale = (sx, sy)`` = full size / read
-    size, so full-resolution points are ``(p + 0.5) * scale - 0.5``. ``mask``: True = valid."""
+    size, so full-resolution points are ``(p + 0.5) * scale - 0.5``. ``mask``: True = valid.
+    ``bands``: the 1-based bands read (three: ``data`` is their luminance)."""
 
     path: Path
     data: np.ndarray
     mask: np.ndarray
     full_shape: tuple[int, int]
     scale: tuple[float, float]
+    bands: tuple[int, ...] = (1,)
 
 
 def _band_choice(ds, path: Path, band: int | None) -> list[int]:
@@ -55,7 +61,8 @@ def _band_choice(ds, path: Path, band: int | None) -> list[int]:
     interp = [ci.name.lower() for ci in ds.colorinterp]
     if ds.count in (3, 4) and interp[:3] == ["red", "green", "blue"]:
         return [1, 2, 3]
-    raise InputError(f"{path}: has {ds.count} bands; choose one with --band N (1-{ds.count})")
+    raise InputError(f"{path}: has {ds.count} bands; choose one with --band N "
+                     f"(1-{ds.count}; --band N,M picks one for each file)")
 
 
 def read_raster(path: str | os.PathLike, band: int | None = None, max_size: int | None = None) -> RasterImage:
@@ -93,9 +100,25 @@ def read_raster(path: str | os.PathLike, band: int | None = None, max_size: int 
         image = np.tensordot(np.asarray(_LUMA), values.astype(np.float64), axes=1)
     else:
         image = values[0]
+    if image.dtype.kind == "f":  # GDAL's mask counts a NaN valid unless the file's nodata is NaN
+        valid &= np.isfinite(image)
     if not valid.any():
-        raise RasterReadError(f"{p}: band {bands[0]} holds only nodata")
-    return RasterImage(p, image, valid, (h, w), (w / out_w, h / out_h))
+        raise RasterReadError(f"{p}: {_what(bands)} holds only nodata or NaN: nothing to match")
+    return RasterImage(p, image, valid, (h, w), (w / out_w, h / out_h), tuple(bands))
+
+
+def _what(bands: Sequence[int]) -> str:
+    return f"band {bands[0]}" if len(bands) == 1 else "the luminance of bands 1-3"
+
+
+def check_not_uniform(image: RasterImage) -> None:
+    """Raise :class:`RasterReadError` when every valid pixel of ``image`` holds one value (an all
+    black file): there is nothing to match."""
+    values = image.data[image.mask]
+    lo, hi = values.min(), values.max()
+    if lo == hi:
+        raise RasterReadError(f"{image.path}: {_what(image.bands)} holds one value ({lo:g}) in every valid "
+                              "pixel: nothing to match")
 
 
 def write_matches_csv(path: str | os.PathLike, matches: Matches) -> None:
@@ -145,14 +168,15 @@ def _file_matcher(matcher: str, model: str | os.PathLike | None, options: LoftrO
 
 def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str | os.PathLike,
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = DEFAULT_MAX_SIZE,
-                band: int | None = None, plot: str | os.PathLike | None = None,
+                band: int | tuple[int | None, int | None] | None = None, plot: str | os.PathLike | None = None,
                 overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False,
                 max_fine_std: float | None = None, coherent: bool = True, grid_shifts: int = 1) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
     ``model`` overrides the LoFTR model path; ``threshold``, ``two_way_fine``, ``max_fine_std``
     and ``grid_shifts`` set the LoFTR matcher's :class:`~nacmosaic.match.options.LoftrOptions`
-    (an error for another matcher); ``coherent`` drops the matches their neighbours do not
+    (an error for another matcher); ``band``: the 1-based band of both files, or one per file
+    (``(band0, band1)``, None = the default choice); ``coherent`` drops the matches their neighbours do not
     support (:mod:`nacmosaic.match.coherence`, tolerances in working-image pixels). Images larger
     than ``max_size`` are read decimated."""
     inputs = [path0, path1]
@@ -163,8 +187,11 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
     options = LoftrOptions(max_size=max_size, threshold=threshold, two_way_fine=two_way_fine,
                            max_fine_std=max_fine_std, grid_shifts=grid_shifts)
     m = _file_matcher(matcher, model, options, coherent)  # model errors before any reading
-    a = read_raster(path0, band, max_size)
-    b = read_raster(path1, band, max_size)
+    band0, band1 = band if isinstance(band, tuple) else (band, band)
+    a = read_raster(path0, band0, max_size)
+    b = read_raster(path1, band1, max_size)
+    check_not_uniform(a)
+    check_not_uniform(b)
     try:
         result = m.match(a.data, b.data, a.mask, b.mask)
     except InputError as err:

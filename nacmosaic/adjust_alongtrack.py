@@ -1,0 +1,204 @@
+"""The global adjustment with along-track displacements (:mod:`nacmosaic.alongtrack`): every
+frame's plane correction ``H_k`` and, for strips, its spline ``D_k(t)``, solved together.
+
+Residuals are ``H_i(p_i) + D_i(t_i) - H_j(p_j) - D_j(t_j)`` in grid pixels over each constraint's
+correspondences (``t``: each point's frame line; D = 0 for frames without the model), robust
+``soft_l1``. Priors: the plane correction's regularisation of :func:`nacmosaic.adjust.adjust`,
+and the spline's smoothness (second differences of its coefficients). Gauge: a strip's D has
+zero mean over its lines (that is H's translation) and, unless the model is ``translation``,
+zero linear trend in t (H's linear terms along track); so that H can carry the trend, a strip's
+linear terms along its own line direction are not regularised (its long overlaps determine
+them), only those across track and the perspective terms.
+
+Parameters: each free frame's normalised plane parameters (as in :mod:`nacmosaic.adjust`), then
+each strip's spline in its gauge basis (``m`` columns per axis). The Jacobian is assembled
+sparse: analytic for the spline and priors (linear), forward differences for the plane part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix, csr_matrix
+
+from nacmosaic.adjust import _N_PARAMS, _TRANSLATION_PARAMS, PAIR_WEIGHT_POINTS, _matrix
+from nacmosaic.alongtrack import Displacement, basis, gauge_basis, second_differences
+from nacmosaic.transforms import apply
+
+#: forward-difference step of the normalised plane parameters (dimensionless; a frame edge moves
+#: by this times its half-size, about 1e-3 px on a 5000 px frame)
+JACOBIAN_STEP = 1e-7
+
+
+@dataclass(frozen=True)
+class AlongTrack:
+    """A strip's along-track model: ``lines`` frame lines, knot ``spacing`` (lines) and
+    ``direction``, the unit vector (grid pixels) a point moves along as its line grows."""
+
+    lines: int
+    spacing: float
+    direction: tuple[float, float] = (0.0, 1.0)
+
+
+class _Layout:
+    """Where each frame's parameters sit in the solver's vector."""
+
+    def __init__(self, free, strips: Mapping[int, AlongTrack], k: int, model: str):
+        self.k, self.free = k, list(free)
+        self.plane = {f: n * k for n, f in enumerate(self.free)}
+        self.gauge = {f: gauge_basis(s.lines, s.spacing, trend=model != "translation") for f, s in strips.items()}
+        pos = len(self.free) * k
+        self.spline = {}
+        for f in sorted(strips):
+            self.spline[f] = pos
+            pos += 2 * self.gauge[f].shape[1]
+        self.size = pos
+
+    def coefficients(self, theta: np.ndarray, f: int) -> np.ndarray:
+        """The spline coefficients (n, 2) of strip f."""
+        g = self.gauge[f]
+        z = theta[self.spline[f]:self.spline[f] + 2 * g.shape[1]].reshape(2, -1).T
+        return g @ z
+
+
+def plane_prior(model: str, k: int, strip: AlongTrack | None) -> np.ndarray:
+    """Rows (r, k) of the regularised combinations of a frame's plane parameters: every
+    non-translation parameter, or for a strip those not along its line direction."""
+    eye = np.eye(k)
+    keep = [q for q in range(k) if q not in _TRANSLATION_PARAMS[model]]
+    if strip is None:
+        return eye[keep]
+    if model in ("translation", "similarity"):  # what similarity has beyond shifts moves along track too
+        return np.zeros((0, k))
+    ux, uy = strip.direction
+    vx, vy = -uy, ux  # across track
+    rows = np.zeros((2, k))
+    rows[0, 0], rows[0, 1] = vx, vy  # (A - I) v, x component: theta0 vx + theta1 vy
+    rows[1, 2], rows[1, 3] = vx, vy
+    return np.vstack([rows, eye[6:8]]) if model == "homography" else rows
+
+
+def solve(constraints, model: str, fixed: Mapping[int, np.ndarray], free: Sequence[int],
+          strips: Mapping[int, AlongTrack], norms: Mapping[int, np.ndarray], scales, theta_plane0: np.ndarray,
+          regularization: float, smoothness: float, loss_scale_px: float, max_nfev: int):
+    """Solve the planes and splines (see module doc). ``theta_plane0``: the free frames' starting
+    plane parameters; ``norms``: each frame's normalisation (3x3). Returns (transforms dict,
+    displacements dict, per-constraint RMS, solver message)."""
+    k = _N_PARAMS[model]
+    lay = _Layout(free, strips, k, model)
+    weights = [np.sqrt(min(1.0, PAIR_WEIGHT_POINTS / max(len(c.points_i), 1))) for c in constraints]
+    spline_at = [(_spline_rows(c.lines_i, c.i, strips, lay), _spline_rows(c.lines_j, c.j, strips, lay))
+                 for c in constraints]
+
+    def transforms(theta):
+        out = {f: np.asarray(h, float) for f, h in fixed.items()}
+        for f in free:
+            out[f] = np.linalg.inv(norms[f]) @ _matrix(theta[lay.plane[f]:lay.plane[f] + k], model) @ norms[f]
+        return out
+
+    def placed(theta, hs, c, n):
+        (ai, aj) = spline_at[n]
+        pi = apply(hs[c.i], c.points_i) + (0 if ai is None else ai @ _z(theta, lay, c.i))
+        pj = apply(hs[c.j], c.points_j) + (0 if aj is None else aj @ _z(theta, lay, c.j))
+        return pi - pj
+
+    priors = _priors(model, k, lay, strips, scales, regularization, smoothness)
+
+    def fun(theta):
+        hs = transforms(theta)
+        parts = [w * placed(theta, hs, c, n).ravel() for n, (c, w) in enumerate(zip(constraints, weights))]
+        parts.append(priors @ theta)
+        return np.concatenate(parts)
+
+    def jac(theta):
+        return _jacobian(theta, constraints, weights, spline_at, lay, transforms, priors, model, norms)
+
+    theta0 = np.zeros(lay.size)
+    theta0[:len(theta_plane0)] = theta_plane0
+    if lay.size and constraints:
+        sol = least_squares(fun, theta0, jac=jac, loss="soft_l1", f_scale=loss_scale_px, x_scale="jac",
+                            method="trf", max_nfev=max_nfev)
+        theta, message = sol.x, str(sol.message)
+    else:
+        theta, message = theta0, "nothing to solve"
+    hs = transforms(theta)
+    disp = {f: Displacement(s.lines, s.spacing, lay.coefficients(theta, f)) for f, s in strips.items()}
+    rms = []
+    for n, c in enumerate(constraints):
+        r = np.linalg.norm(placed(theta, hs, c, n), axis=1)
+        rms.append(float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan"))
+    return hs, disp, rms, message
+
+
+def _z(theta: np.ndarray, lay: _Layout, f: int) -> np.ndarray:
+    """Strip f's gauge coordinates (m, 2)."""
+    m = lay.gauge[f].shape[1]
+    return theta[lay.spline[f]:lay.spline[f] + 2 * m].reshape(2, -1).T
+
+
+def _spline_rows(lines, f: int, strips, lay: _Layout):
+    """Sparse (N, m) matrix from strip f's gauge coordinates to its displacement at the points'
+    lines (a few non-zeros per row: the gauge basis is the identity away from the strip's ends);
+    None when f has no spline."""
+    if f not in strips:
+        return None
+    if lines is None:
+        raise ValueError(f"frame {f} has the along-track model but a constraint gives no lines for its points")
+    s = strips[f]
+    return (basis(lines, s.lines, s.spacing) @ csr_matrix(lay.gauge[f])).tocoo()
+
+
+def _priors(model, k, lay: _Layout, strips, scales, regularization, smoothness) -> np.ndarray:
+    """The prior rows as one dense (r, size) matrix acting on the whole parameter vector."""
+    blocks = []
+    for f in lay.free:
+        rows = plane_prior(model, k, strips.get(f))
+        b = np.zeros((len(rows), lay.size))
+        b[:, lay.plane[f]:lay.plane[f] + k] = regularization * float(scales[f]) * rows
+        blocks.append(b)
+    for f in sorted(strips):
+        g = lay.gauge[f]
+        m = g.shape[1]
+        d = second_differences(g.shape[0]) @ g
+        for axis in range(2):
+            b = np.zeros((len(d), lay.size))
+            b[:, lay.spline[f] + axis * m:lay.spline[f] + (axis + 1) * m] = smoothness * d
+            blocks.append(b)
+    return np.vstack(blocks) if blocks else np.zeros((0, lay.size))
+
+
+def _jacobian(theta, constraints, weights, spline_at, lay: _Layout, transforms, priors, model, norms):
+    """Sparse Jacobian of the residuals (constraint rows, then the prior rows)."""
+    hs = transforms(theta)
+    rows, cols, vals = [], [], []
+    r0 = 0
+    for n, (c, w) in enumerate(zip(constraints, weights)):
+        npts = len(c.points_i)
+        for f, pts, sign, a in ((c.i, c.points_i, 1.0, spline_at[n][0]), (c.j, c.points_j, -1.0, spline_at[n][1])):
+            base = apply(hs[f], pts)
+            if f in lay.plane:
+                p0 = lay.plane[f]
+                for q in range(lay.k):
+                    t = theta[p0:p0 + lay.k].copy()
+                    t[q] += JACOBIAN_STEP
+                    h = np.linalg.inv(norms[f]) @ _matrix(t, model) @ norms[f]
+                    d = sign * w * ((apply(h, pts) - base) / JACOBIAN_STEP).ravel()
+                    rows.append(r0 + np.arange(2 * npts))
+                    cols.append(np.full(2 * npts, p0 + q))
+                    vals.append(d)
+            if a is not None:
+                m = a.shape[1]
+                for axis in range(2):
+                    rows.append(r0 + 2 * a.row + axis)
+                    cols.append(lay.spline[f] + axis * m + a.col)
+                    vals.append(sign * w * a.data)
+        r0 += 2 * npts
+    pr, pc = np.nonzero(priors)
+    rows.append(r0 + pr)
+    cols.append(pc)
+    vals.append(priors[pr, pc])
+    shape = (r0 + len(priors), lay.size)
+    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape).tocsr()

@@ -1,0 +1,251 @@
+"""The along-track model (issue 20): the spline basis and its gauge, the adjustment of strips with
+drift and jitter from synthetic correspondences, and the displaced pull compositing samples
+through. Strips are 400 x 4000 grid pixels, north up, frame pixels = grid pixels."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+from affine import Affine
+
+from nacmosaic.adjust import Constraint, adjust
+from nacmosaic.adjust_alongtrack import AlongTrack
+from nacmosaic.alongtrack import (Displacement, DisplacedPull, basis, gauge_basis, is_strip, n_coefficients)
+from nacmosaic.alongtrack_plot import render_displacement
+from nacmosaic.frames import open_frame
+from nacmosaic.grid import MosaicGrid
+from nacmosaic.transforms import apply
+from nacmosaic.warp import warp_to_grid
+from synth.pointing import PointingErrorConfig, pointing_error
+
+WIDTH, LINES, STEP = 400, 4000, 300  # strips 300 px apart: 100 px overlaps
+SPACING = 256.0
+#: a 1 m/px north-up georeferencing shared by the test frame and its grid
+FRAME_TRANSFORM = Affine(1.0, 0.0, 1000.0, 0.0, -1.0, 5000.0)
+
+
+def _errors():
+    """Per strip the true error: a point its input placement puts at p truly lies at p + e(p_y).
+    Strip 0 (the anchor) and strip 2 have none beyond a shift; strip 1 drifts 10 px and jitters
+    0.5 px RMS at periods of 1500-3000 lines (inside the spline's bandwidth at SPACING)."""
+    e1 = pointing_error(LINES, PointingErrorConfig(drift_px=10, jitter_px=0.5, jitter_period_lines=(1500, 3000),
+                                                   seed=1)).total
+    return [np.zeros((LINES, 2)), e1, np.zeros((LINES, 2))], [np.zeros(2), np.array([5.0, -3.0]), np.array([-4.0, 7.0])]
+
+
+def _error_at(errors, shifts, k, y):
+    return np.stack([np.interp(y, np.arange(LINES), errors[k][:, a]) for a in (0, 1)], axis=1) + shifts[k]
+
+
+def _placed(errors, shifts, k, ground):
+    """Input placement p of ground points: p + e_k(p_y) = ground (fixed-point)."""
+    p = ground.copy()
+    for _ in range(30):
+        p = ground - _error_at(errors, shifts, k, p[:, 1])
+    return p
+
+
+def _constraints(errors, shifts, n=600, noise=0.2, outliers=30, seed=0):
+    rng = np.random.default_rng(seed)
+    cons = []
+    for k in range(2):
+        g = np.column_stack([rng.uniform((k + 1) * STEP + 10, k * STEP + WIDTH - 10, n),
+                             rng.uniform(10, LINES - 10, n)])
+        pi = _placed(errors, shifts, k, g) + rng.normal(0, noise, g.shape)
+        pj = _placed(errors, shifts, k + 1, g) + rng.normal(0, noise, g.shape)
+        pj[:outliers] += rng.uniform(-20, 20, (outliers, 2))
+        cons.append(Constraint(k, k + 1, pi, pj, pi[:, 1], pj[:, 1]))
+    return cons
+
+
+def _solve(cons, strips):
+    centres = np.array([[k * STEP + WIDTH / 2 - 0.5, LINES / 2 - 0.5] for k in range(3)])
+    return adjust(3, cons, "homography", {0: np.eye(3)}, centres, np.full(3, LINES / 2), along_track=strips)
+
+
+def _error_along(sol, errors, shifts, k, with_displacement):
+    """Distance (px) between the solved and the true placement along strip k's centre line."""
+    y = np.arange(0.0, LINES, 5.0)
+    p = np.column_stack([np.full_like(y, k * STEP + WIDTH / 2), y])
+    est = apply(sol.transforms[k], p) + (sol.displacements[k].at(y) if with_displacement else 0.0)
+    return np.linalg.norm(est - (p + _error_at(errors, shifts, k, y)), axis=1)
+
+
+def test_basis_is_a_partition_of_unity_and_the_gauge_removes_mean_and_trend():
+    t = np.arange(LINES, dtype=np.float64)
+    b = basis(np.linspace(-5, LINES + 5, 999), LINES, SPACING).toarray()
+    assert np.allclose(b.sum(axis=1), 1.0) and b.shape[1] == n_coefficients(LINES, SPACING)
+    for trend in (False, True):
+        d = basis(t, LINES, SPACING) @ gauge_basis(LINES, SPACING, trend)
+        assert np.abs(d.mean(axis=0)).max() < 1e-12
+        if trend:
+            assert np.abs(((t - t.mean())[:, None] * d).mean(axis=0)).max() < 1e-9
+    assert is_strip(400, 1200, "auto") and not is_strip(400, 1199, "auto")
+    assert is_strip(400, 400, "on") and not is_strip(400, 4000, "off")
+
+
+def test_along_track_model_follows_drift_and_jitter_where_a_homography_cannot():
+    errors, shifts = _errors()
+    cons = _constraints(errors, shifts)
+    plane = _solve(cons, None)
+    assert plane.displacements == []  # no strip: the plane-only solver, as before
+    assert np.percentile(_error_along(plane, errors, shifts, 1, False), 90) > 2.0
+    strips = {f: AlongTrack(LINES, SPACING) for f in (1, 2)}
+    sol = _solve(cons, strips)
+    for k in (1, 2):  # every part of each strip, not just on average
+        assert _error_along(sol, errors, shifts, k, True).max() < 0.5, k
+    assert sol.displacements[0] is None  # the fixed anchor gets none
+    curve = sol.displacements[1].curve()
+    assert curve["max_px"] > 5 and len(curve["lines"]) == len(curve["dx_px"]) == len(curve["dy_px"])
+
+
+def test_frames_without_drift_get_a_flat_displacement():
+    errors, shifts = _errors()
+    errors = [np.zeros((LINES, 2))] * 3  # shifts only
+    sol = _solve(_constraints(errors, shifts), {f: AlongTrack(LINES, SPACING) for f in (1, 2)})
+    for k in (1, 2):
+        # within the 0.2 px matching noise, chained from the anchor: the spline does not chase it
+        assert sol.displacements[k].curve()["max_px"] < 0.25, k
+        assert _error_along(sol, errors, shifts, k, True).max() < 0.25, k
+
+
+def _frame(tmp_path, width=64, height=240):
+    """A north-up GeoTIFF whose pixels are the grid's (:data:`FRAME_TRANSFORM`)."""
+    path = tmp_path / "strip.tif"
+    yy, xx = np.mgrid[0:height, 0:width]
+    img = (100 + 60 * np.sin(xx / 5.0) * np.cos(yy / 7.0)).astype(np.float32)
+    with rasterio.open(path, "w", driver="GTiff", width=width, height=height, count=1, dtype="float32",
+                       transform=FRAME_TRANSFORM) as ds:
+        ds.write(img, 1)
+    return open_frame(path), img
+
+
+def test_displaced_pull_inverts_the_placement_and_samples_once(tmp_path):
+    frame, img = _frame(tmp_path)
+    grid = MosaicGrid(None, FRAME_TRANSFORM, 64, 240)
+    coef = np.zeros((n_coefficients(240, 32.0), 2))
+    coef[:, 0] = 1.5 * np.sin(np.arange(len(coef)) / 2.0)  # x shift varying along track
+    coef[:, 1] = 0.8 * np.cos(np.arange(len(coef)) / 3.0)
+    disp = Displacement(240, 32.0, coef)
+    h = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+    pull = DisplacedPull(np.linalg.inv(h), disp)
+    gy, gx = np.mgrid[20:220, 8:56].astype(np.float64)
+    sx, sy = pull.source(frame, grid, gx, gy)
+    back = apply(h, np.column_stack([sx.ravel(), sy.ravel()])) + disp.at(sy.ravel())
+    assert np.abs(back - np.column_stack([gx.ravel(), gy.ravel()])).max() < 1e-3
+    warped = warp_to_grid(frame, grid, 8, 20, 48, 200, pull=pull)
+    assert np.allclose(warped.src_x, sx) and np.allclose(warped.src_y, sy)
+    assert warped.valid.all() and np.isfinite(warped.values).all()
+
+
+def test_displacement_picture():
+    coef = np.zeros((n_coefficients(4000, SPACING), 2))
+    coef[:, 0] = np.linspace(-3, 3, len(coef))
+    pic = render_displacement(Displacement(4000, SPACING, coef), "strip.tif")
+    assert pic.shape == (260, 640, 3) and pic.dtype == np.uint8
+    red = (pic[..., 2] > 180) & (pic[..., 0] < 80)
+    assert red.sum() > 300  # the dx curve is drawn
+
+
+@pytest.mark.parametrize("mode", ["sideways"])
+def test_bad_mode_is_a_parameter_error(mode):
+    from nacbase.errors import ParameterError
+    from nacmosaic.alongtrack import check_mode
+
+    with pytest.raises(ParameterError):
+        check_mode(mode)
+
+
+def test_strip_pairs_keep_matches_along_a_bending_overlap():
+    from nacmosaic.strip_pairs import estimate_pieces, local_rms
+    from nacmosaic.transforms import estimate
+
+    rng = np.random.default_rng(3)
+    n = 1500
+    p0 = np.column_stack([rng.uniform(300, 400, n), rng.uniform(0, LINES, n)])
+    t = p0[:, 1] / LINES
+    bend = np.column_stack([6 * np.sin(2 * np.pi * t), 4 * np.cos(3 * np.pi * t)])  # relative drift
+    p1 = p0 + [3.0, -2.0] + bend + rng.normal(0, 0.2, p0.shape)
+    bad = rng.random(n) < 0.1
+    p1[bad] += rng.uniform(-30, 30, (bad.sum(), 2))
+    _, one = estimate(p0, p1, "homography", threshold=1.0)
+    h, local = estimate_pieces(p0, p1, "homography", threshold=1.0)
+    good = ~bad & (np.linalg.norm(p1 - p0 - [3.0, -2.0] - bend, axis=1) < 0.8)
+    assert one.sum() < 0.6 * good.sum()  # one plane transform keeps only part of the strip
+    assert h is not None and (local & good).sum() > 0.95 * good.sum() and (local & bad).sum() < 0.02 * bad.sum()
+    assert local_rms(p0[local], p1[local], "homography") < 0.35  # the noise, not the bend
+
+
+def test_cli_words_a_bad_along_track_mode_with_its_flag(tmp_path):
+    from typer.testing import CliRunner
+
+    from nacmosaic.cli import app
+
+    frame, _ = _frame(tmp_path)
+    args = ["build", str(frame.path), "-o", str(tmp_path / "m.tif")]
+    res = CliRunner().invoke(app, [*args, "--along-track", "sideways"])
+    assert res.exit_code == 1 and "--along-track" in res.output, res.output
+    res = CliRunner().invoke(app, [*args, "--knot-spacing", "0"])
+    assert res.exit_code == 1 and "--knot-spacing" in res.output, res.output
+
+
+def _strip_errors(report: dict) -> dict:
+    """Per strip the RMS and the largest distance (grid px) between its built and its true
+    placement, at its centre column every 4th line (as bench/bench_strips.py measures it)."""
+    from rasterio.crs import CRS
+
+    from nacmosaic.grid import frame_to_grid
+    from synth.strip_truth import load_truth
+
+    g = report["grid"]
+    off = g["offset_in_working_grid"]
+    grid = MosaicGrid(CRS.from_wkt(report["crs"]), Affine(*g["transform"]) @ Affine.translation(-off[0], -off[1]), 1, 1)
+    out = {}
+    for row in report["frames"]:
+        frame, truth = open_frame(row["file"]), load_truth(row["file"])
+        ys = np.arange(0, frame.height, 4.0)
+        pts = np.column_stack([np.full_like(ys, frame.width / 2), ys])
+        est = apply(np.array(row["correction_grid_px"]), frame_to_grid(frame, grid, pts))
+        if "along_track" in row:
+            a = row["along_track"]
+            est = est + Displacement(a["frame_lines"], a["knot_spacing_lines"], np.array(a["coefficients_px"])).at(ys)
+        gx, gy = grid.map_to_pixel(*truth.true_map(pts).T)
+        e = np.linalg.norm(est - np.column_stack([gx, gy]), axis=1)
+        out[row["name"]] = (float(np.sqrt(np.mean(e ** 2))), float(e.max()))
+    return out
+
+
+@pytest.mark.slow  # about a minute: three rendered strips, two builds with the learned matcher
+def test_build_follows_the_drift_of_simulated_strips(tmp_path):
+    from nacmosaic.build import BuildConfig, build_mosaic
+    from nacmosaic.register import RegistrationConfig
+    from synth.strip import StripConfig, write_strip
+
+    paths = []
+    # The anchor s0 has no pointing error, so the truth is absolute. Four drift harmonics over
+    # 2000 lines bend far faster than over a real strip's 52,224: knots every 256 lines.
+    for k, az in enumerate((0.0, 0.0, 30.0)):
+        err = PointingErrorConfig(drift_px=0.0 if k == 0 else 4.0, jitter_px=0.0 if k == 0 else 0.3,
+                                  jitter_period_lines=(1200.0, 2400.0), seed=k)
+        cfg = StripConfig(width=320, lines=2000, offset_x_m=k * 112.0, sun_azimuth_deg=az, sun_elevation_deg=15.0,
+                          error=err, dem_seed=4, shadow_reach_px=64, block_lines=512)
+        paths.append(tmp_path / f"s{k}.tif")
+        write_strip(paths[-1], cfg)
+    errors = {}
+    for mode in ("off", "auto"):
+        out = tmp_path / mode / "m.tif"
+        out.parent.mkdir()
+        config = BuildConfig(anchor="s0.tif", knot_spacing_lines=256.0, registration=RegistrationConfig(along_track=mode))
+        report = build_mosaic(paths, out, config)
+        errors[mode] = _strip_errors(report)
+    assert all("along_track" in f for f in report["frames"][1:]) and "along_track" not in report["frames"][0]
+    assert len(report["along_track"]["plots"]) == 2 and all(Path(p).is_file() for p in report["along_track"]["plots"])
+    for name in ("s1.tif", "s2.tif"):
+        (rms_off, max_off), (rms_on, max_on) = errors["off"][name], errors["auto"][name]
+        # measured: off 1.35 / 1.26 px RMS (3.3 px max), along track 0.25 / 0.62 px RMS (0.7 / 1.6
+        # px max); what is left sits mostly in the first and last few hundred lines, where fewer
+        # matches hold the spline's end coefficients, and in s2's cross-sun pair
+        assert max_off > 2.0 and rms_on < 0.75 and rms_on < 0.6 * rms_off and max_on < 0.6 * max_off, errors
