@@ -27,6 +27,7 @@ from typer.testing import CliRunner
 
 from nacmosaic.cli import app
 from synth.nac_samples import NacSampleConfig, render_nac_samples
+from rasterkit import copy_without_georeferencing
 
 #: six small frames (the renderer's fixed count), suns 10 deg apart: SIFT registers them in ~1 s
 SCENE = NacSampleConfig(frame_width=160, frame_height=240, overlap_x=0.5, seed=3,
@@ -715,13 +716,7 @@ def test_frames_in_other_units_are_not_taken_for_shadow(kind, inputs, tmp_path):
 
 def test_a_frame_without_georeferencing_listed_first_leaves_the_mosaic_its_crs(inputs, tmp_path):
     a, b = inputs
-    with rasterio.open(b) as ds:
-        data, tags = ds.read(1), ds.tags()
-    bare = tmp_path / "bare_B.tif"
-    with rasterio.open(bare, "w", driver="GTiff", width=data.shape[1], height=data.shape[0], count=1,
-                       dtype="uint8") as ds:
-        ds.write(data, 1)
-        ds.update_tags(**tags)
+    bare = copy_without_georeferencing(b, tmp_path / "bare_B.tif")
     out = tmp_path / "m.tif"
     result = runner.invoke(app, ["build", str(bare), str(a), "--matcher", "sift", "-o", str(out)])
     assert result.exit_code == 0, result.output

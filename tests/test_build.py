@@ -23,6 +23,7 @@ from typer.testing import CliRunner
 
 from nacmosaic.cli import app
 from synth.nac_samples import NacSampleConfig, dem_from_truth, render_nac_samples
+from rasterkit import copy_without_georeferencing
 
 SUNS = ((0.0, 5.0), (10.0, 6.0), (20.0, 5.5), (50.0, 6.0), (40.0, 5.0), (30.0, 4.5))
 SCENE = NacSampleConfig(frame_width=320, frame_height=480, overlap_x=0.5, suns=SUNS, seed=3)
@@ -529,13 +530,7 @@ def test_a_pair_short_of_inliers_is_registered_again_on_a_denser_grid():
 
 def test_frame_without_georeferencing_is_placed_by_registration(scene, tmp_path):
     a, b = _three(scene)[:2]
-    with rasterio.open(b) as ds:
-        data, tags = ds.read(1), ds.tags()
-    bare = tmp_path / "bare_B.tif"
-    with rasterio.open(bare, "w", driver="GTiff", width=data.shape[1], height=data.shape[0], count=1,
-                       dtype="uint8") as ds:
-        ds.write(data, 1)
-        ds.update_tags(**tags)
+    bare = copy_without_georeferencing(b, tmp_path / "bare_B.tif")
     out = tmp_path / "m.tif"
     # B lies 160 px east of A; without georeferencing it starts on top of A.
     with warnings.catch_warnings(record=True) as caught:
