@@ -20,7 +20,7 @@ from nacmosaic.products.pds3 import LabelError
 
 FIX = Path(__file__).parent / "fixtures" / "lroc-index"
 LABEL = FIX / "CUMINDEX_0066C.LBL"
-TABLE = FIX / "CUMINDEX_head12.TAB"
+TABLE = FIX / "CUMINDEX_head200.TAB"
 ROW = 903
 
 
@@ -41,7 +41,7 @@ def test_layout_from_the_real_label():
 def test_every_real_row_has_its_columns_at_the_labels_byte_positions():
     layout = read_layout(LABEL)
     rows = _rows()
-    assert len(rows) == 12 and all(r.endswith(b"\r\n") for r in rows)
+    assert len(rows) == 200 and all(r.endswith(b"\r\n") for r in rows)
     for row in rows:
         for c in layout.columns.values():
             before, after = row[c.start - 1:c.start], row[c.start + c.size:c.start + c.size + 1]
@@ -67,6 +67,22 @@ def test_real_rows_spot_checked_against_the_text():
     right = rows["M101014224RE"]
     assert (right["IMAGE_LINES"], right["LINE_SAMPLES"], right["EMISSION_ANGLE"]) == (5120, 5064, 1.13)
     assert rows["M101013765CE"]["NAC_FRAME_ID"] is None  # a WAC row: N/A
+
+
+def test_real_rows_beyond_the_first_twelve_spot_checked_against_the_text():
+    layout = read_layout(LABEL)
+    rows = _rows()
+    assert len(rows) == 200 and len({layout.parse_row(r)["PRODUCT_ID"] for r in rows}) == 200
+    row100 = layout.parse_row(rows[99])  # the 100th row, read off the text
+    assert (row100["PRODUCT_ID"], row100["NAC_FRAME_ID"], row100["ORBIT_NUMBER"]) == ("M101018066RE", "RIGHT", 73)
+    assert (row100["CENTER_LATITUDE"], row100["CENTER_LONGITUDE"], row100["INCIDENCE_ANGLE"]) == (64.65, 174.68, 90.43)
+    assert row100["START_TIME"] == "2009-06-30 16:19:59.697"
+    found = find_rows(TABLE, layout, ["M101022926RE", "M101020920ME"])
+    last = found["M101022926RE"]  # the 200th row: a 104448-line product near the equator, orbit 74
+    assert (last["IMAGE_LINES"], last["LINE_SAMPLES"], last["ORBIT_NUMBER"]) == (104448, 2532, 74)
+    assert (last["CENTER_LATITUDE"], last["CENTER_LONGITUDE"], last["RESOLUTION"]) == (10.44, 352.36, 2.519)
+    wac = found["M101020920ME"]  # a WAC monochrome row (row 155): no NAC frame
+    assert wac["NAC_FRAME_ID"] is None and wac["CENTER_LATITUDE"] == -84.99
 
 
 def _synthetic_table(tmp_path: Path, n: int) -> tuple[Path, list[str]]:

@@ -16,7 +16,7 @@ from test_products import write_cdr
 FIX = Path(__file__).parent / "fixtures"
 REAL = FIX / "real-lroc"
 LABEL = FIX / "lroc-index" / "CUMINDEX_0066C.LBL"
-TABLE = FIX / "lroc-index" / "CUMINDEX_head12.TAB"
+TABLE = FIX / "lroc-index" / "CUMINDEX_head200.TAB"
 
 
 def _index_with(tmp_path: Path, product_id: str) -> Path:
