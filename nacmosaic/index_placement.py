@@ -15,8 +15,9 @@ Checked against the product: the row's IMAGE_LINES x LINE_SAMPLES must be the ra
 the corners' extent must match the size times RESOLUTION (within quantisation and the along-track
 scale freedom of a pushbroom). The orientation is checked against ``LRO_FLIGHT_DIRECTION``
 (``-X``: the image is a rotation of the ground, ``+X``: a mirror image, the spacecraft flying
-yawed by 180 deg) and ``ORBIT_NODE`` (A: lines run north, D: south); the real index rows in
-tests/fixtures (``-X``, ascending) give lines running north and samples west, a rotation.
+yawed by 180 deg); the real index rows of the near side in tests/fixtures (``-X``, ascending)
+give lines running north and samples west, a rotation. ``ORBIT_NODE`` is not checked: the far-side
+rows of the same ascending orbit have lines running south.
 """
 
 from __future__ import annotations
@@ -51,12 +52,18 @@ PAIR_ERROR_FACTOR = math.sqrt(2.0)
 #: the corners' across-track span may differ from LINE_SAMPLES x RESOLUTION by this share...
 ACROSS_TOLERANCE = 0.2
 #: ...and the along-track span from IMAGE_LINES x RESOLUTION by this share (the line rate need not
-#: match the ground speed: a real 52224-line row spans 13 % more than its nominal size)
-ALONG_TOLERANCE = 0.3
+#: match the ground speed: a real 52224-line row spans 13 % more than its nominal size, and a
+#: real 52224-line row near the south pole (M101021090LE, RESOLUTION 1.268 m, the mean of
+#: 0.86-1.67) 32 % more)
+ALONG_TOLERANCE = 0.5
 #: ...beyond this many corner quanta (the span's own rounding)
 SPAN_QUANTA = 2.0
-#: the orbit-node check is skipped this close to a pole (deg), where "north" turns along a strip
-NODE_CHECK_POLE_DEG = 1.0
+#: strips at least this long (m) place their middle line at the row's CENTER: there the centre's
+#: 0.01 deg rounding is under 1.5 % of the length, and real 100,000-line rows put their centre
+#: 230-530 m off the arc's midpoint
+CENTRE_NODE_MIN_M = 20_000.0
+#: ...unless it lies farther than this share of the strip from the midpoint (a row in error)
+CENTRE_NODE_MAX_SHIFT = 0.05
 #: mosaics centred poleward of this latitude (deg) default to polar stereographic
 POLAR_LATITUDE_DEG = 60.0
 SOUTH_POLAR_CRS, NORTH_POLAR_CRS = "IAU_2015:30135", "IAU_2015:30130"
@@ -107,7 +114,8 @@ def placement_from_row(frame: Frame, row: Mapping, crs: CRS) -> StripPlacement:
     if corners is None:
         raise IndexPlacementError(f"{frame.path}: index row {pid} has no corner coordinates (N/A)")
     check_size(frame, row, corners)
-    strip = _strip_model({c: _unit(*corners[c]) for c in CORNERS}, f"{frame.path}: index row {pid}")
+    strip = _strip_model({c: _unit(*corners[c]) for c in CORNERS}, f"{frame.path}: index row {pid}",
+                         _centre(row))
     w, h = frame.width, frame.height
     from pyproj import Transformer
 
@@ -125,20 +133,24 @@ def placement_from_row(frame: Frame, row: Mapping, crs: CRS) -> StripPlacement:
                                         margin_m=max(MIN_INDEX_MARGIN_M, PAIR_ERROR_FACTOR * error))
 
 
-def _strip_model(vec: Mapping[str, np.ndarray], what: str):
+def _strip_model(vec: Mapping[str, np.ndarray], what: str, centre: np.ndarray | None = None):
     """The strip as ``(t, s) -> unit vectors``: line fraction ``t`` (0 first line, 1 last) along
     the great circle through the centres of its first and last lines, sample fraction ``s`` (0
     first sample, 1 last) along a constant across-track vector (the mean of the first and last
     lines', in the track's moving frame). Averaging the four rounded corners so, the footprint
     keeps the shape of a real strip (parallel sides, even line spacing) instead of a quadrilateral
-    bent by each corner's rounding, which no registration model could undo. ``vec``: the corners'
-    unit vectors by name; ``what`` starts the error message."""
+    bent by each corner's rounding, which no registration model could undo. On a long strip the
+    lines need not be evenly spaced along the arc (the ground speed changes over an elliptical
+    orbit): there the row's ``centre`` (unit vector) sets where the middle line falls
+    (:func:`_line_to_arc`). ``vec``: the corners' unit vectors by name; ``what`` starts the error
+    message."""
     c0, c1 = _norm(vec["UPPER_LEFT"] + vec["UPPER_RIGHT"]), _norm(vec["LOWER_LEFT"] + vec["LOWER_RIGHT"])
     axis = np.cross(c0, c1)
     if np.linalg.norm(axis) < 1e-12:
         raise IndexPlacementError(f"{what} puts the first and last lines at the same point"
                                   " (0.01 deg corners are too coarse for a frame this short)")
     axis = axis / np.linalg.norm(axis)
+    to_arc = _line_to_arc(c0, c1, axis, centre)
 
     def frame_at(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         track = _norm(np.cross(axis, c))
@@ -152,7 +164,7 @@ def _strip_model(vec: Mapping[str, np.ndarray], what: str):
     alpha, beta = np.mean(across, axis=0)
 
     def strip(t: np.ndarray, s: np.ndarray) -> np.ndarray:
-        c = _slerp(c0, c1, np.asarray(t, float)[..., None])
+        c = _slerp(c0, c1, to_arc(np.asarray(t, float))[..., None])
         c = c / np.linalg.norm(c, axis=-1, keepdims=True)
         track = np.cross(axis, c)
         track = track / np.linalg.norm(track, axis=-1, keepdims=True)
@@ -165,6 +177,28 @@ def _strip_model(vec: Mapping[str, np.ndarray], what: str):
 
 def _norm(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
+
+
+def _centre(row: Mapping) -> np.ndarray | None:
+    """The row's CENTER_LONGITUDE / CENTER_LATITUDE as a unit vector (None when not given)."""
+    lon, lat = row.get("CENTER_LONGITUDE"), row.get("CENTER_LATITUDE")
+    return None if lon is None or lat is None else _unit(float(lon), float(lat))
+
+
+def _line_to_arc(c0: np.ndarray, c1: np.ndarray, axis: np.ndarray, centre: np.ndarray | None):
+    """Line fraction -> arc fraction from ``c0`` to ``c1``: the identity, or on a strip longer
+    than :data:`CENTRE_NODE_MIN_M` the quadratic through (0, 0), (0.5, u_c), (1, 1), where u_c is
+    the arc fraction of ``centre`` projected on the track (kept within
+    :data:`CENTRE_NODE_MAX_SHIFT` of 0.5, where the map stays monotonic and plausible)."""
+    total = math.acos(float(np.clip(c0 @ c1, -1.0, 1.0)))
+    if centre is None or total * MOON_RADIUS_M < CENTRE_NODE_MIN_M:
+        return lambda t: t
+    on_track = _norm(centre - (centre @ axis) * axis)
+    u_c = math.atan2(float(np.cross(c0, on_track) @ axis), float(c0 @ on_track)) / total
+    if abs(u_c - 0.5) > CENTRE_NODE_MAX_SHIFT:
+        return lambda t: t
+    bend = 4.0 * (u_c - 0.5)
+    return lambda t: t + bend * t * (1.0 - t)
 
 
 def prior_error_m(row: Mapping) -> float:
@@ -204,7 +238,8 @@ def check_size(frame: Frame, row: Mapping, corners: Mapping[str, tuple[float, fl
 
 def orientation_notes(frame: Frame, row: Mapping, placement: StripPlacement) -> list[str]:
     """Disagreements between the placed footprint's orientation and the row's flight direction,
-    orbit node and frame id (one-line warnings; the corners are used as they are)."""
+    and between the row's frame id and the label's (one-line warnings; the corners are used as
+    they are)."""
     notes, pid = [], row.get("PRODUCT_ID")
     c = placement.pixel_to_map(np.array([[0, 0], [frame.width - 1, 0], [0, frame.height - 1]], float))
     east_north = _local_east_north(placement.crs, c)
@@ -214,12 +249,9 @@ def orientation_notes(frame: Frame, row: Mapping, placement: StripPlacement) -> 
     if direction in ("+X", "-X") and mirrored != (direction == "+X"):
         notes.append(f"{frame.name}: index row {pid} corners make the image {'a mirror image' if mirrored else 'a rotation'} "
                      f"of the ground, unexpected for flight direction {direction}; the corners are used")
-    node, lat = row.get("ORBIT_NODE"), row.get("CENTER_LATITUDE")
-    if node in ("A", "D") and lat is not None and abs(lat) < 90 - NODE_CHECK_POLE_DEG:
-        north = b[1] > 0
-        if north != (node == "A"):
-            notes.append(f"{frame.name}: index row {pid}: lines run {'north' if north else 'south'} on an "
-                         f"{'ascending' if node == 'A' else 'descending'} orbit; the corners are used")
+    # ORBIT_NODE is not checked against the lines' direction: the real rows of a far-side pass
+    # (orbit 73, longitude 174) say "A" while their lines run south, so the flag names the
+    # orbit's half, not the local direction of travel
     fid, own = row.get("NAC_FRAME_ID"), frame.product.frame_id if frame.product else None
     if fid and own and fid.upper() != own.upper():
         notes.append(f"{frame.name}: index row {pid} is for the {fid} camera, the label says {own}")

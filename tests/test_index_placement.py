@@ -74,7 +74,7 @@ def _small(tmp_path: Path, extra: dict | None = None) -> list[dict]:
 
 def test_rows_written_in_the_real_layout_round_trip_the_real_rows():
     layout, formats = read_layout(LABEL), column_formats(LABEL)
-    data = (FIX / "CUMINDEX_head12.TAB").read_bytes()
+    data = (FIX / "CUMINDEX_head200.TAB").read_bytes()
     for k in range(0, len(data), layout.row_bytes):
         raw = data[k:k + layout.row_bytes]
         assert format_row(layout, layout.parse_row(raw), formats) == raw
@@ -186,10 +186,11 @@ def test_bad_index_input_is_one_line_and_nothing_is_written(tmp_path, case, matc
 
 
 def _stretched(to_map):
-    """A mapping twice as long along track (corners of another product's size)."""
+    """A mapping four times as long along track (corners of another product's size: beyond the
+    pushbroom's along-track freedom of 50 % plus the corners' rounding)."""
     def f(p):
         q = np.asarray(p, float).copy()
-        q[:, 1] = q[:, 1] * 2.0
+        q[:, 1] = q[:, 1] * 4.0
         return to_map(q)
     return f
 
@@ -252,30 +253,56 @@ def test_reseat_moves_index_placed_frames_by_their_pair_fit(tmp_path):
     assert moved_from_prior_m(moved[1], grid, np.eye(3)) > 20 * PX
 
 
-def test_the_real_nac_rows_place_their_products_without_complaint():
-    """Every NAC row of the real fixture (-X, ascending; 5120- and 52224-line products) passes the
-    size check and the orientation checks, and its placed centre is the row's CENTER within the
-    coordinates' rounding."""
+def _real_nac_rows(first: int | None = None) -> list[dict]:
+    layout = read_layout(LABEL)
+    data = (FIX / "CUMINDEX_head200.TAB").read_bytes()[:None if first is None else first * layout.row_bytes]
+    rows = [layout.parse_row(data[k:k + layout.row_bytes]) for k in range(0, len(data), layout.row_bytes)]
+    return [r for r in rows if r["NAC_FRAME_ID"]]
+
+
+def _placement_complaints(row: dict) -> list[str]:
+    """What keeps the real index row ``row`` from placing its product cleanly: a refusal, an
+    orientation note, or a placed centre farther from the row's CENTER than its rounding."""
+    from pyproj import Transformer
+
     from nacmosaic.frames import Frame
     from nacmosaic.index_placement import MOON_RADIUS_M, default_crs, placement_from_row
     from nacmosaic.products.product import CDR, Product
 
-    layout = read_layout(LABEL)
-    data = (FIX / "CUMINDEX_head12.TAB").read_bytes()
-    rows = [layout.parse_row(data[k:k + layout.row_bytes]) for k in range(0, len(data), layout.row_bytes)]
-    rows = [r for r in rows if r["NAC_FRAME_ID"]]
-    assert len(rows) == 10
-    from pyproj import Transformer
-
-    for row in rows:
-        path = Path(f"{row['PRODUCT_ID']}.IMG")
-        frame = Frame(path, None, Affine.identity(), row["LINE_SAMPLES"], row["IMAGE_LINES"], "int16", None, None,
-                      False, Product(path, CDR, product_id=row["PRODUCT_ID"], frame_id=row["NAC_FRAME_ID"]))
-        crs = default_crs([row])
+    path = Path(f"{row['PRODUCT_ID']}.IMG")
+    frame = Frame(path, None, Affine.identity(), row["LINE_SAMPLES"], row["IMAGE_LINES"], "int16", None, None,
+                  False, Product(path, CDR, product_id=row["PRODUCT_ID"], frame_id=row["NAC_FRAME_ID"]))
+    crs = default_crs([row])
+    try:
         placement = placement_from_row(frame, row, crs)
-        assert orientation_notes(frame, row, placement) == [], row["PRODUCT_ID"]
-        centre = placement.pixel_to_map(np.array([[(frame.width - 1) / 2, (frame.height - 1) / 2]]))[0]
-        to_map = Transformer.from_crs(CRS.from_string("+proj=longlat +R=1737400 +no_defs").to_wkt(), crs.to_wkt(),
-                                      always_xy=True)
-        expected = np.array(to_map.transform(row["CENTER_LONGITUDE"], row["CENTER_LATITUDE"]))
-        assert np.hypot(*(centre - expected)) < math.radians(0.015) * MOON_RADIUS_M, row["PRODUCT_ID"]
+    except NacMosaicError as e:
+        return [f"refused: {e}"]
+    out = list(orientation_notes(frame, row, placement))
+    centre = placement.pixel_to_map(np.array([[(frame.width - 1) / 2, (frame.height - 1) / 2]]))[0]
+    to_map = Transformer.from_crs(CRS.from_string("+proj=longlat +R=1737400 +no_defs").to_wkt(), crs.to_wkt(),
+                                  always_xy=True)
+    expected = np.array(to_map.transform(row["CENTER_LONGITUDE"], row["CENTER_LATITUDE"]))
+    off = float(np.hypot(*(centre - expected)))
+    if off >= math.radians(0.015) * MOON_RADIUS_M:
+        out.append(f"centre {off:.0f} m from the row's CENTER")
+    return out
+
+
+def test_the_real_nac_rows_place_their_products_without_complaint():
+    """Every NAC row among the first 12 rows of the real fixture (-X, ascending; 5120- and
+    52224-line products) passes the size check and the orientation checks, and its placed centre
+    is the row's CENTER within the coordinates' rounding."""
+    rows = _real_nac_rows(first=12)
+    assert len(rows) == 10
+    for row in rows:
+        assert _placement_complaints(row) == [], row["PRODUCT_ID"]
+
+
+def test_all_200_real_rows_place_their_nac_products_without_complaint():
+    """All 184 NAC rows of the 200 real ones: 5,000- to 104,448-line products, near and far side,
+    near the south pole (a row whose RESOLUTION is the mean of 0.86-1.67 m), each placed with its
+    middle line at the row's CENTER on strips over 20 km."""
+    rows = _real_nac_rows()
+    assert len(rows) == 184
+    complaints = {r["PRODUCT_ID"]: c for r in rows if (c := _placement_complaints(r))}
+    assert complaints == {}
