@@ -15,6 +15,7 @@ without the along-track model (``--compare-off`` runs a second build with ``--al
 
     python bench/bench_strips.py                               # 8 full-size strips (5064 x 52224)
     python bench/bench_strips.py --orbits 2 --width 1266 --lines 6000 --workdir bench_out/strips_small --compare-off
+    python bench/bench_strips.py ... --adjust-only    # the same again, adjustment alone from the pair cache
 """
 
 from __future__ import annotations
@@ -73,9 +74,7 @@ def strip_errors(report: dict) -> dict:
 
     from nacmosaic.alongtrack import Displacement
     from nacmosaic.frames import open_frame
-    from nacmosaic.grid import MosaicGrid, frame_to_grid
-    from nacmosaic.transforms import apply
-    from synth.strip_truth import load_truth
+    from nacmosaic.grid import MosaicGrid
 
     g = report["grid"]
     off = g["offset_in_working_grid"]
@@ -85,26 +84,66 @@ def strip_errors(report: dict) -> dict:
     for row in report["frames"]:
         if row.get("correction_grid_px") is None:
             continue
-        frame, truth = open_frame(row["file"]), load_truth(row["file"])
-        ys = np.arange(0, frame.height, 4.0)
-        errs = []
-        for share in (0.1, 0.5, 0.9):
-            pts = np.column_stack([np.full_like(ys, share * (frame.width - 1)), ys])
-            est = apply(np.array(row["correction_grid_px"]), frame_to_grid(frame, grid, pts))
-            if "along_track" in row:
-                a = row["along_track"]
-                d = Displacement(a["frame_lines"], a["knot_spacing_lines"], np.array(a["coefficients_px"]))
-                est = est + d.at(ys)
-            m = truth.true_map(pts)
-            gx, gy = grid.map_to_pixel(m[:, 0], m[:, 1])
-            errs.append(np.linalg.norm(est - np.column_stack([gx, gy]), axis=1))
-        e = np.concatenate(errs)
-        out[row["name"]] = dict(rms=float(np.sqrt(np.mean(e ** 2))), p90=float(np.percentile(e, 90)),
-                                max=float(e.max()),
-                                jitter_rms=float(truth.meta["error"]["jitter_rms_px"]),
-                                drift_peak=float(truth.meta["error"]["drift_peak_px"]),
-                                floor=spline_floor(truth.error, report["along_track"]["knot_spacing_lines"]))
+        a = row.get("along_track")
+        d = None if a is None else Displacement(a["frame_lines"], a["knot_spacing_lines"],
+                                                 np.array(a["coefficients_px"]))
+        out[row["name"]] = frame_errors(open_frame(row["file"]), grid, np.array(row["correction_grid_px"]), d,
+                                        report["along_track"]["knot_spacing_lines"])
     return out
+
+
+def frame_errors(frame, grid, correction: np.ndarray, displacement, spacing: float) -> dict:
+    """One frame's placement error (grid px) along its lines against its truth: RMS, p90 and
+    max over every 4th line at 10 / 50 / 90 % across, and the RMS over its first and last tenth
+    of lines and the rest (``ends``: first, middle, last)."""
+    from nacmosaic.grid import frame_to_grid
+    from nacmosaic.transforms import apply
+    from synth.strip_truth import load_truth
+
+    truth = load_truth(frame.path)
+    ys = np.arange(0, frame.height, 4.0)
+    errs = []
+    for share in (0.1, 0.5, 0.9):
+        pts = np.column_stack([np.full_like(ys, share * (frame.width - 1)), ys])
+        est = apply(correction, frame_to_grid(frame, grid, pts))
+        if displacement is not None:
+            est = est + displacement.at(ys)
+        m = truth.true_map(pts)
+        gx, gy = grid.map_to_pixel(m[:, 0], m[:, 1])
+        errs.append(np.linalg.norm(est - np.column_stack([gx, gy]), axis=1))
+    e = np.concatenate(errs)
+    per_line = np.sqrt(np.mean(np.square(errs), axis=0))
+    q = max(1, len(ys) // 10)
+    ends = [float(np.sqrt(np.mean(per_line[sl] ** 2))) for sl in (slice(0, q), slice(q, -q), slice(-q, None))]
+    return dict(rms=float(np.sqrt(np.mean(e ** 2))), p90=float(np.percentile(e, 90)), max=float(e.max()),
+                ends=ends, jitter_rms=float(truth.meta["error"]["jitter_rms_px"]),
+                drift_peak=float(truth.meta["error"]["drift_peak_px"]), floor=spline_floor(truth.error, spacing))
+
+
+class _AdjustedOnly(Exception):
+    """Stops an ``--adjust-only`` build once the adjustment is done."""
+
+
+def _adjust_only(build, times: dict) -> dict:
+    """Wrap ``build.adjust_frames`` so the build stops after it; returns the dict it fills with
+    the per-strip errors of its solution."""
+    solve, found = build.adjust_frames, {}
+
+    def adjust_then_stop(frames, results, model, anchor, reference, excluded, require_connected, grid,
+                         along_track="auto", knot_spacing=512.0, **kw):
+        t = time.perf_counter()
+        sol = solve(frames, results, model, anchor, reference, excluded, require_connected, grid, along_track,
+                    knot_spacing, **kw)
+        times["adjust"] = time.perf_counter() - t
+        for k, f in enumerate(frames):
+            if sol.transforms[k] is not None and k not in excluded:
+                d = sol.displacements[k] if sol.displacements else None
+                found[f.path.name] = frame_errors(f, grid, np.asarray(sol.transforms[k]), d, knot_spacing)
+        found["_pairs"] = [sum(r.accepted for r in results), len(results)]
+        raise _AdjustedOnly()
+
+    build.adjust_frames = adjust_then_stop
+    return found
 
 
 def spline_floor(error: np.ndarray, spacing: float) -> float:
@@ -163,6 +202,17 @@ def child(spec: dict) -> None:
     config = build.BuildConfig(matcher=spec["matcher"], anchor=spec["anchor"], overwrite=True, **extra,
                                registration=RegistrationConfig(along_track=spec["along_track"]))
     t = time.perf_counter()
+    if spec.get("adjust_only"):  # errors of the adjustment alone, matches from the pair cache
+        found = _adjust_only(build, times)
+        try:
+            build.build_mosaic(spec["paths"], spec["out"], config)
+        except _AdjustedOnly:
+            pass
+        accepted, pairs = found.pop("_pairs")
+        print(json.dumps(dict(seconds=time.perf_counter() - t, stages=times, errors=found, registered=len(found),
+                              accepted=accepted, pairs=pairs, mosaic=[0, 0],
+                              peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)))
+        return
     report = build.build_mosaic(spec["paths"], spec["out"], config)
     total = time.perf_counter() - t
     times["compose tiles"] = times.pop("compose + COG") - times.get("COG encode", 0.0)
@@ -173,10 +223,12 @@ def child(spec: dict) -> None:
                           peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)))  # Linux: kB
 
 
-def run_build(paths, out: Path, matcher, along_track: str, knot_spacing=None, window_every=None) -> dict:
+def run_build(paths, out: Path, matcher, along_track: str, knot_spacing=None, window_every=None,
+              adjust_only=False) -> dict:
     """One build in a child process (its own peak RSS in the result)."""
     spec = dict(paths=[str(p) for p in paths], out=str(out), matcher=matcher, anchor=paths[0].name,
-                along_track=along_track, knot_spacing=knot_spacing, window_every=window_every)
+                along_track=along_track, knot_spacing=knot_spacing, window_every=window_every,
+                adjust_only=adjust_only)
     proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True)
     if proc.returncode != 0:
         print(proc.stderr[-3000:], file=sys.stderr)
@@ -192,10 +244,11 @@ def print_result(label: str, r: dict, n_frames: int, mpx: float) -> None:
     for name, s in sorted(r["stages"].items(), key=lambda kv: -kv[1]):
         print(f"  {name:42s} {s:8.1f} s  {s / r['seconds'] * 100:5.1f} %  {s / n_frames:6.1f} s/frame")
     print(f"  {'strip':18s} {'drift':>6s} {'jitter':>6s} {'RMS':>6s} {'p90':>6s} {'max':>6s} {'floor':>6s}"
+          f"  {'RMS first / middle / last tenth':>31s}"
           "  (grid px; floor: RMS of the true error a spline at the knot spacing cannot follow)")
     for name, e in r["errors"].items():
         print(f"  {name:18s} {e['drift_peak']:6.1f} {e['jitter_rms']:6.2f} {e['rms']:6.2f} {e['p90']:6.2f}"
-              f" {e['max']:6.2f} {e['floor']:6.2f}")
+              f" {e['max']:6.2f} {e['floor']:6.2f}  {' / '.join(f'{v:.2f}' for v in e['ends']):>31s}")
 
 
 def main() -> None:
@@ -214,6 +267,9 @@ def main() -> None:
     ap.add_argument("--knot-spacing", type=float, default=None, help="build --knot-spacing (default: its own)")
     ap.add_argument("--window-every", type=int, default=None,
                     help="refinement window every N px along strip pairs (default: nacmosaic.strip_pairs')")
+    ap.add_argument("--adjust-only", action="store_true",
+                    help="stop each build after the adjustment and report its errors alone (matches from the "
+                         "pair cache of an earlier run with the same --workdir and mode; no mosaic is written)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -232,7 +288,7 @@ def main() -> None:
     for mode in modes:
         tag = mode if mode == "off" else f"{mode}_k{args.knot_spacing or 'default'}_w{args.window_every or 'default'}"
         r = run_build(paths, args.workdir / f"mosaic_{tag}.tif", args.matcher, mode, args.knot_spacing,
-                      args.window_every)
+                      args.window_every, args.adjust_only)
         print_result(f"along-track {tag}", r, n, mpx)
 
 

@@ -4,7 +4,10 @@ frame's plane correction ``H_k`` and, for strips, its spline ``D_k(t)``, solved 
 Residuals are ``H_i(p_i) + D_i(t_i) - H_j(p_j) - D_j(t_j)`` in grid pixels over each constraint's
 correspondences (``t``: each point's frame line; D = 0 for frames without the model), robust
 ``soft_l1``. Priors: the plane correction's regularisation of :func:`nacmosaic.adjust.adjust`,
-and the spline's smoothness (second differences of its coefficients). Gauge: a strip's D has
+the spline's smoothness (second differences of its coefficients) and, outside the lines that
+matches hold absolutely (:func:`held_lines`), its tension: D's slope there is pulled to the
+drift's, its mean slope over the nearest held lines, so a loose end neither wanders nor carries
+the jitter's last slope on (:data:`nacmosaic.alongtrack.DEFAULT_TENSION`). Gauge: a strip's D has
 zero mean over its lines (that is H's translation) and, unless the model is ``translation``,
 zero linear trend in t (H's linear terms along track); so that H can carry the trend, a strip's
 linear terms along its own line direction are not regularised (its long overlaps determine
@@ -17,6 +20,7 @@ sparse: analytic for the spline and priors (linear), forward differences for the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -25,12 +29,27 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 
 from nacmosaic.adjust import _N_PARAMS, _TRANSLATION_PARAMS, PAIR_WEIGHT_POINTS, _matrix
-from nacmosaic.alongtrack import Displacement, basis, gauge_basis, second_differences
+from nacmosaic.alongtrack import (DEFAULT_TENSION, Displacement, basis, basis_derivative, gauge_basis,
+                                  n_coefficients, second_differences)
 from nacmosaic.transforms import apply
 
 #: forward-difference step of the normalised plane parameters (dimensionless; a frame edge moves
 #: by this times its half-size, about 1e-3 px on a 5000 px frame)
 JACOBIAN_STEP = 1e-7
+#: options of the solver's sparse (LSMR) trust-region steps: its default extra regularisation of
+#: each step stalled some solves (reduced bench with the truth's matches, 256-line knots: 200
+#: evaluations without meeting ``ftol``, 1.9 px RMS against 0.7 px once converged in under 50);
+#: the priors keep the problem well posed without it
+TRUST_REGION_OPTIONS = {"regularize": False}
+#: a strip is held from its this-many-th first to its this-many-th last correspondence with a
+#: held frame: a stray match or two past the others does not extend it
+MIN_HOLD_POINTS = 3
+#: spacing (knot spacings) of the lines where the tension prior acts: several per span, so it
+#: reaches a loose end shorter than one span
+TENSION_EVERY = 0.125
+#: held lines (frame lines) whose mean slope a loose end continues: longer than the slowest
+#: jitter periods (a few thousand lines), so it is the drift's slope, not the jitter's
+TENSION_BASELINE_LINES = 3000.0
 
 
 @dataclass(frozen=True)
@@ -105,7 +124,8 @@ def solve(constraints, model: str, fixed: Mapping[int, np.ndarray], free: Sequen
         pj = apply(hs[c.j], c.points_j) + (0 if aj is None else aj @ _z(theta, lay, c.j))
         return pi - pj
 
-    priors = _priors(model, k, lay, strips, scales, regularization, smoothness)
+    held = held_lines(constraints, strips)
+    priors = _priors(model, k, lay, strips, scales, regularization, smoothness, held)
 
     def fun(theta):
         hs = transforms(theta)
@@ -120,7 +140,7 @@ def solve(constraints, model: str, fixed: Mapping[int, np.ndarray], free: Sequen
     theta0[:len(theta_plane0)] = theta_plane0
     if lay.size and constraints:
         sol = least_squares(fun, theta0, jac=jac, loss="soft_l1", f_scale=loss_scale_px, x_scale="jac",
-                            method="trf", max_nfev=max_nfev)
+                            method="trf", max_nfev=max_nfev, tr_options=TRUST_REGION_OPTIONS)
         theta, message = sol.x, str(sol.message)
     else:
         theta, message = theta0, "nothing to solve"
@@ -151,8 +171,58 @@ def _spline_rows(lines, f: int, strips, lay: _Layout):
     return (basis(lines, s.lines, s.spacing) @ csr_matrix(lay.gauge[f])).tocoo()
 
 
-def _priors(model, k, lay: _Layout, strips, scales, regularization, smoothness) -> np.ndarray:
-    """The prior rows as one dense (r, size) matrix acting on the whole parameter vector."""
+def held_lines(constraints, strips: Mapping[int, AlongTrack]) -> dict[int, tuple[float, float]]:
+    """Per strip, the frame lines (lo, hi) between which matches hold it absolutely: the extent
+    of its correspondences with a frame that is itself held there (a frame without a spline is
+    held everywhere: fixed, or rigid under its plane correction; a strip within its own held
+    lines), followed through the pairs until nothing changes. A strip's ends that reach past its
+    neighbours, where only its LE/RE twin (which floats with it) overlaps it, fall outside;
+    (inf, -inf) when nothing holds it."""
+    held = {f: (math.inf, -math.inf) for f in strips}
+    for _ in range(len(strips) + 1):
+        new = dict(held)
+        for c in constraints:
+            for f, lines, g, other in ((c.i, c.lines_i, c.j, c.lines_j), (c.j, c.lines_j, c.i, c.lines_i)):
+                if f not in strips or not len(lines):
+                    continue
+                ok = np.ones(len(lines), bool) if g not in strips else (other >= held[g][0]) & (other <= held[g][1])
+                if ok.sum() >= MIN_HOLD_POINTS:
+                    t = np.sort(lines[ok])
+                    lo, hi = t[MIN_HOLD_POINTS - 1], t[-MIN_HOLD_POINTS]
+                    new[f] = (min(new[f][0], lo), max(new[f][1], hi))
+        if new == held:
+            break
+        held = new
+    return held
+
+
+def _tension_rows(s: AlongTrack, held: tuple[float, float]) -> np.ndarray:
+    """(r, n_coefficients) rows of the tension prior at lines every :data:`TENSION_EVERY` knot
+    spacings outside the strip's ``held`` lines (lo, hi): ``spacing`` times the gap between
+    dD/dt there and D's mean slope over the nearest :data:`TENSION_BASELINE_LINES` held lines
+    (the drift's slope, which jitter averages out of), scaled so that a knot spacing's worth of
+    rows weighs like one first difference of the coefficients."""
+    t = np.arange(0.0, s.lines - 1.0 + 1e-9, s.spacing * TENSION_EVERY)
+    lo, hi = held
+    scale = s.spacing * np.sqrt(TENSION_EVERY)
+    if lo > hi:  # nothing holds it: level off everywhere
+        return scale * basis_derivative(t, s.lines, s.spacing).toarray()
+    out = []
+    for ends, sel in (((lo, min(lo + TENSION_BASELINE_LINES, hi)), t < lo),
+                      ((max(hi - TENSION_BASELINE_LINES, lo), hi), t > hi)):
+        if not sel.any():
+            continue
+        rows = basis_derivative(t[sel], s.lines, s.spacing).toarray()
+        if ends[1] - ends[0] >= s.spacing:  # else: level off
+            b = basis(np.array(ends), s.lines, s.spacing).toarray()
+            rows -= (b[1] - b[0]) / (ends[1] - ends[0])
+        out.append(rows)
+    return scale * (np.vstack(out) if out else np.zeros((0, n_coefficients(s.lines, s.spacing))))
+
+
+def _priors(model, k, lay: _Layout, strips, scales, regularization, smoothness, held) -> np.ndarray:
+    """The prior rows as one dense (r, size) matrix acting on the whole parameter vector; the
+    tension rows only outside each strip's ``held`` lines (:func:`held_lines`)."""
     blocks = []
     for f in lay.free:
         rows = plane_prior(model, k, strips.get(f))
@@ -162,10 +232,11 @@ def _priors(model, k, lay: _Layout, strips, scales, regularization, smoothness) 
     for f in sorted(strips):
         g = lay.gauge[f]
         m = g.shape[1]
-        d = second_differences(g.shape[0]) @ g
+        n = g.shape[0]
+        d = np.vstack([smoothness * second_differences(n), DEFAULT_TENSION * _tension_rows(strips[f], held[f])]) @ g
         for axis in range(2):
             b = np.zeros((len(d), lay.size))
-            b[:, lay.spline[f] + axis * m:lay.spline[f] + (axis + 1) * m] = smoothness * d
+            b[:, lay.spline[f] + axis * m:lay.spline[f] + (axis + 1) * m] = d
             blocks.append(b)
     return np.vstack(blocks) if blocks else np.zeros((0, lay.size))
 

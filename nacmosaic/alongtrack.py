@@ -35,6 +35,14 @@ DEFAULT_KNOT_SPACING_LINES = 512.0
 #: weight of the smoothness prior: a second difference of 1 px between neighbouring coefficients
 #: costs like a residual of this many pixels, so spans without matches follow their neighbours
 DEFAULT_SMOOTHNESS = 1.0
+#: weight of the tension prior (:func:`nacmosaic.adjust_alongtrack.held_lines`): past the lines
+#: that matches hold absolutely (a strip reaching beyond its neighbours, held there only by its
+#: LE/RE twin, which floats with it), a gap of 1 px per knot spacing between D's slope and the
+#: drift's costs like a residual of this many pixels, so the curve continues the drift instead of
+#: its last jitter slope (reduced bench: those ends 1.7-1.9 px RMS -> 0.9-1.2 px; 3 brought
+#: 0.5-0.9 px there but more elsewhere). Drift that bends within the loose end (much faster than
+#: a real strip's) is what this costs: the slow build test 0.25 / 0.62 -> 0.32 / 0.69 px RMS
+DEFAULT_TENSION = 1.0
 #: the choices of ``--along-track``
 ALONG_TRACK_MODES = ("auto", "on", "off")
 #: fixed-point iterations inverting p -> H(p) + D(t(p)) when compositing; each shrinks the error
@@ -118,6 +126,19 @@ def gauge_basis(lines: int, spacing: float, trend: bool) -> np.ndarray:
     out[rest, np.arange(len(rest))] = 1.0
     out[elim] = -np.linalg.solve(g[:, elim], g[:, rest])
     return out
+
+
+def basis_derivative(t: np.ndarray, lines: int, spacing: float) -> csr_matrix:
+    """Sparse (N, n_coefficients) matrix of the basis functions' derivatives (per line) at lines
+    ``t`` inside the strip (beyond it D is constant: zero there)."""
+    spans = n_spans(lines, spacing)
+    t = np.ravel(np.asarray(t, np.float64))
+    i, s = _span_position(t, lines, spans)
+    w = np.stack([-(1 - s) ** 2, 3 * s * s - 4 * s, -3 * s * s + 2 * s + 1, s * s], axis=1) / 2.0
+    w *= spans / lines * ((t >= -0.5) & (t <= lines - 0.5))[:, None]
+    cols = i[:, None] + np.arange(4)[None, :]
+    rows = np.repeat(np.arange(len(i)), 4)
+    return csr_matrix((w.ravel(), (rows, cols.ravel())), shape=(len(i), spans + 3))
 
 
 def second_differences(n: int) -> np.ndarray:

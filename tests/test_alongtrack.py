@@ -112,6 +112,30 @@ def test_frames_without_drift_get_a_flat_displacement():
         assert _error_along(sol, errors, shifts, k, True).max() < 0.25, k
 
 
+def test_a_strip_end_that_nothing_holds_levels_off_instead_of_carrying_the_jitter_on():
+    from nacmosaic.adjust_alongtrack import held_lines
+
+    # Strips 1 and 2 (LE/RE twins, overlapping everywhere) jitter 1 px RMS at periods of 300-1000
+    # lines; the anchor holds strip 1 only up to line 3000, so past it the twins float together.
+    held_to = 3000
+    e = [pointing_error(LINES, PointingErrorConfig(drift_px=2, jitter_px=1.0, jitter_period_lines=(300, 1000),
+                                                   seed=s)).total for s in (2, 12)]
+    errors, shifts = [np.zeros((LINES, 2)), *e], [np.zeros(2), np.array([5.0, -3.0]), np.array([-4.0, 7.0])]
+    cons = _constraints(errors, shifts)
+    c0 = cons[0]
+    keep = c0.points_i[:, 1] < held_to
+    cons[0] = Constraint(0, 1, c0.points_i[keep], c0.points_j[keep], c0.lines_i[keep], c0.lines_j[keep])
+    strips = {f: AlongTrack(LINES, SPACING) for f in (1, 2)}
+    held = held_lines(cons, strips)
+    # strip 2 is held through its twin, where the twin is held
+    assert all(0 < held[f][0] < 50 and held_to - 100 < held[f][1] < held_to for f in (1, 2)), held
+    sol = _solve(cons, strips)
+    y = np.arange(0.0, LINES, 5.0)
+    free = np.concatenate([_error_along(sol, errors, shifts, k, True)[y >= held_to] for k in (1, 2)])
+    # measured: 1.00 px RMS (1.95 px max); carrying the last slope on (no tension): 2.52 (4.89)
+    assert np.sqrt(np.mean(free ** 2)) < 1.5 and free.max() < 3.0
+
+
 def _frame(tmp_path, width=64, height=240):
     """A north-up GeoTIFF whose pixels are the grid's (:data:`FRAME_TRANSFORM`)."""
     path = tmp_path / "strip.tif"
@@ -245,7 +269,8 @@ def test_build_follows_the_drift_of_simulated_strips(tmp_path):
     assert len(report["along_track"]["plots"]) == 2 and all(Path(p).is_file() for p in report["along_track"]["plots"])
     for name in ("s1.tif", "s2.tif"):
         (rms_off, max_off), (rms_on, max_on) = errors["off"][name], errors["auto"][name]
-        # measured: off 1.35 / 1.26 px RMS (3.3 px max), along track 0.25 / 0.62 px RMS (0.7 / 1.6
-        # px max); what is left sits mostly in the first and last few hundred lines, where fewer
-        # matches hold the spline's end coefficients, and in s2's cross-sun pair
+        # measured: off 1.35 / 1.26 px RMS (3.3 px max), along track 0.32 / 0.69 px RMS (1.0 / 1.8
+        # px max; 0.25 / 0.62 before the tension prior: no match holds the last ~290 lines, and
+        # this drift bends 3.5 times faster than a real strip's, so levelling off costs there);
+        # what is left sits mostly in those ends and in s2's cross-sun pair
         assert max_off > 2.0 and rms_on < 0.75 and rms_on < 0.6 * rms_off and max_on < 0.6 * max_off, errors
