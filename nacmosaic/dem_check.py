@@ -25,6 +25,7 @@ from rasterio.windows import Window
 from nacbase.errors import ParameterError, first_line
 from nacbase.rasters import open_raster
 from nacmosaic.grid import MosaicGrid
+from synth.dem_io import read_heights
 
 #: the Moon's whole relief is about 20 km (Hertz crater floor to the highest far-side peak):
 #: a larger height range is not lunar terrain in metres
@@ -122,17 +123,6 @@ def _slopes_deg(heights: np.ndarray, valid: np.ndarray, pixel_m: float) -> np.nd
     dx = np.abs(np.diff(heights, axis=1))[valid[:, 1:] & valid[:, :-1]]
     dy = np.abs(np.diff(heights, axis=0))[valid[1:, :] & valid[:-1, :]]
     return np.degrees(np.arctan(np.concatenate([dx, dy]) / pixel_m))
-
-
-def read_heights(ds, window: Window) -> tuple[np.ndarray, np.ndarray]:
-    """Band 1 of ``ds`` over ``window`` in metres (scale and offset applied) as float64, and its
-    validity (GDAL's mask and finiteness)."""
-    raw = ds.read(1, window=window, masked=True)
-    scale = ds.scales[0] if ds.scales and ds.scales[0] is not None else 1.0
-    offset = ds.offsets[0] if ds.offsets and ds.offsets[0] is not None else 0.0
-    data = np.asarray(raw.data, np.float64) * scale + offset
-    valid = ~np.ma.getmaskarray(raw) & np.isfinite(data)
-    return data, valid
 
 
 def _check_window(ds, frame_bounds, crs) -> tuple[np.ndarray, np.ndarray]:

@@ -26,11 +26,12 @@ from rasterio.windows import Window, from_bounds
 
 from nacbase.atomic import atomic_output
 from nacbase.rasters import open_raster
-from nacmosaic.dem_check import DemSource, read_heights
+from nacmosaic.dem_check import DemSource
 from nacmosaic.frames import Frame, same_crs
 from nacmosaic.grid import MosaicGrid, frame_to_map
 from nacmosaic.overlap import Footprint
 from nacmosaic.sun import map_to_lonlat, north_to_grid
+from synth.dem_io import read_heights
 
 #: photometric model of the renders (the frames' own is unknown; lunar-Lambert is the usual fit)
 TIE_PHOTOMETRY = "lunar_lambert"

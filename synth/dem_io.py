@@ -113,6 +113,20 @@ def _radius_to_height(path: str, data: np.ndarray, valid: np.ndarray, crs_wkt: s
     return data
 
 
+def read_heights(src, window) -> tuple[np.ndarray, np.ndarray]:
+    """Band 1 of the open rasterio dataset ``src`` over ``window`` as float64 heights in metres
+    (``raw * scale + offset``; planetary radii become heights above the CRS's radius, see
+    :func:`read_dem`), and its validity (GDAL's mask and finiteness). Unfilled: invalid pixels
+    keep whatever the file holds there."""
+    raw = src.read(1, window=window, masked=True)
+    scale = src.scales[0] if src.scales and src.scales[0] is not None else 1.0
+    offset = src.offsets[0] if src.offsets and src.offsets[0] is not None else 0.0
+    data = np.asarray(raw.data, dtype=np.float64) * scale + offset
+    valid = ~np.ma.getmaskarray(raw) & np.isfinite(data)
+    crs = _wkt2(src.crs) if src.crs is not None else None
+    return _radius_to_height(src.name, data, valid, crs), valid
+
+
 def read_dem(path: str | os.PathLike, window: tuple[int, int, int, int] | None = None,
              pixel_size: float | None = None) -> Dem:
     """Read band 1 of a DEM file.
@@ -150,18 +164,12 @@ def read_dem(path: str | os.PathLike, window: tuple[int, int, int, int] | None =
                 raise InputError(f"window {tuple(window)}: outside {path} ({src.width} x {src.height} pixels)")
             win = Window(col_off, row_off, width, height)
         try:
-            raw = src.read(1, window=win, masked=True)
+            data, valid = read_heights(src, win)
         except RasterioError as exc:
             raise RasterReadError(f"{path}: cannot read pixels: {exc}") from None
-        scale = src.scales[0] if src.scales and src.scales[0] is not None else 1.0
-        offset = src.offsets[0] if src.offsets and src.offsets[0] is not None else 0.0
         transform = (None if src.transform.is_identity
                      else src.transform @ Affine.translation(win.col_off, win.row_off))
         crs = _wkt2(src.crs) if src.crs is not None else None
-    mask = np.ma.getmaskarray(raw)
-    data = np.asarray(raw.data, dtype=np.float64) * scale + offset
-    valid = ~mask & np.isfinite(data)
-    data = _radius_to_height(path, data, valid, crs)
     heights = fill_nearest(data.astype(np.float32), valid)
     log.debug("%s: read %s at %.3f m/px, %d invalid pixels", path, heights.shape, psize, (~valid).sum())
     return Dem(heights=np.ascontiguousarray(heights, dtype=np.float32), pixel_size=psize,
