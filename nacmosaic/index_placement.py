@@ -33,11 +33,10 @@ from rasterio.crs import CRS
 from nacbase.errors import InputError
 from nacmosaic.frames import Frame
 from nacmosaic.strip_placement import StripPlacement
+from synth.dem_io import MOON_RADIUS_M  # the IAU 2015 sphere the index's coordinates live on
 
 log = logging.getLogger(__name__)
 
-#: the IAU 2015 lunar sphere radius (m): the index's planetocentric coordinates live on it
-MOON_RADIUS_M = 1737400.0
 #: half the 0.01 deg step of the index's F6.2 corner coordinates (deg)
 CORNER_QUANTUM_DEG = 0.005
 #: relief assumed for the displacement part of the prior error (m): lunar highlands reach km
