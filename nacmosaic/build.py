@@ -27,7 +27,8 @@ from nacmosaic.alongtrack_plot import write_displacement_plots
 from nacmosaic.compose import ComposeConfig, write_mosaic
 from nacmosaic.dem_tie import check_build_dem, gain_anchors, solve_with_ties, tie_frames
 from nacmosaic.engine import check_engine_options, open_engine
-from nacmosaic.frames import Frame, FrameStats, drop_duplicate_paths, frame_stats, open_frame, open_frames
+from nacmosaic.frames import (Frame, FrameStats, drop_duplicate_paths, first_placed, frame_stats, open_frame,
+                              open_frames)
 from nacmosaic.grid import mosaic_grid
 from nacmosaic.match_pictures import write_match_pictures
 from nacmosaic.matcher_spec import MatcherSpec
@@ -184,8 +185,7 @@ def _load_inputs(record: BuildRecord, config: BuildConfig):
     if config.index is not None:
         from nacmosaic.index_sun import with_index_sun
 
-        placed = next((f for f in frames if f.georeferenced or f.placement is not None), frames[0])
-        frames = with_index_sun(frames, config.index, config.index_label, parse_crs(config.crs) or placed.crs,
+        frames = with_index_sun(frames, config.index, config.index_label, parse_crs(config.crs) or first_placed(frames).crs,
                                 rows=place.rows)
         record.inputs = [f.path for f in frames]  # an unprojected frame the index lacks is left out
     return frames, stats, place

@@ -90,6 +90,11 @@ class Frame:
         return self.path.name
 
     @property
+    def placed(self) -> bool:
+        """Whether the frame has a placement of its own: map georeferencing or an index footprint."""
+        return self.georeferenced or self.placement is not None
+
+    @property
     def pixel_size(self) -> float:
         """Metres per pixel (geometric mean of the two axes)."""
         t = self.transform
@@ -148,16 +153,22 @@ def open_frames(paths: Sequence[str | os.PathLike], sun_csv: str | os.PathLike |
     if place is not None:
         frames = place(frames)
     # the pixel frame lent to unplaced frames is a placed frame's, whatever the input order
-    first = next((f for f in frames if f.georeferenced or f.placement is not None), frames[0])
+    first = first_placed(frames)
     out = []
     for f in frames:
-        if not f.georeferenced and f.placement is None:
+        if not f.placed:
             log.warning("%s has no georeferencing: placing it in the pixel frame of %s "
                         "(registration must find its position; use a large search margin)",
                         f.name, first.name)
             f = replace(f, crs=first.crs, transform=first.transform if first.georeferenced else Affine.identity())
         out.append(f)
     return out
+
+
+def first_placed(frames: Sequence[Frame]) -> Frame:
+    """The first frame with a placement of its own (:attr:`Frame.placed`), else the first frame:
+    the one whose CRS and pixel lattice the mosaic takes, whatever the input order."""
+    return next((f for f in frames if f.placed), frames[0])
 
 
 def drop_duplicate_paths(paths: Sequence[str | os.PathLike]) -> list[Path]:

@@ -18,7 +18,7 @@ from rasterio.crs import CRS
 
 from nacbase.errors import InputError, ParameterError
 from nacbase.geo import map_to_pixel_centre, pixel_centre_to_map
-from nacmosaic.frames import Frame, same_crs, source_coords
+from nacmosaic.frames import Frame, first_placed, same_crs, source_coords
 
 #: reprojection round-off tolerated at a grid edge (pixels): an edge 1e-9 px past a boundary is on it
 EDGE_TOLERANCE_PX = 1e-6
@@ -114,7 +114,7 @@ def mosaic_grid(frames: Sequence[Frame], crs: CRS | None = None, res: float | No
     """
     if not frames:
         raise InputError("no frames to mosaic")
-    first = next((f for f in frames if f.georeferenced or f.placement is not None), frames[0])
+    first = first_placed(frames)
     crs = crs if crs is not None else first.crs
     if res is None:
         res = min(_pixel_size_in(f, crs) for f in frames)

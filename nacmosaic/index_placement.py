@@ -294,7 +294,7 @@ def index_placer(index, index_label, crs: CRS | None):
         placed = with_index_placement(frames, rows, ids, target) if found else list(frames)
         kept = []
         for f, pid in zip(placed, ids):
-            if f.georeferenced or f.placement is not None:
+            if f.placed:
                 kept.append(f)
                 continue
             log.warning("%s: product %s has no map georeferencing and is not in the index %s: left out of the "

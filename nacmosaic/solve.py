@@ -59,7 +59,7 @@ def adjust_frames(frames: Sequence[Frame], results: Sequence[PairRegistration], 
     main = next(gi for gi, g in enumerate(groups) if tied in g) if tied is not None else 0
     # ``ground``: DEM renders (nacmosaic.dem_tie), each fixed at identity; one stands as its group's anchor
     # a frame without georeferencing has no position of its own to lend its group
-    placed = {k for k, f in enumerate(frames) if f.georeferenced or getattr(f, "placement", None) is not None}
+    placed = {k for k, f in enumerate(frames) if f.placed}
     anchors = [_fixed_frame(g, reference, anchor, constraints, ground, placed) for g in groups]
     _report_disconnected(frames, [g for gi, g in enumerate(groups) if gi != main and not set(g) & set(ground)],
                          reference, require_connected)  # a group tied to the DEM is on the ground
