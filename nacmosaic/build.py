@@ -39,7 +39,6 @@ from nacmosaic.register import NO_OVERLAP, PairRegistration, RegistrationConfig
 from nacmosaic.report import BuildRecord, build_report, preview_path, report_path, write_json, write_preview
 from nacmosaic.qgis_project import qgis_output_paths, write_qgis_outputs
 from nacmosaic.lit_check import check_frames_lit
-from nacmosaic.small_frames import reject_too_small
 from nacmosaic.solve import TONES, adjust_frames, tone_gains
 from nacmosaic.units import unit_scales
 from nacmosaic.worklock import WorkLock, remove_stale_temporaries
@@ -355,9 +354,6 @@ def register_pairs(record: BuildRecord, pairs, matcher_spec: MatcherSpec, margin
     for r in results:
         if r is not None:
             _log_pair(frames, r, " (cached)")
-    for n, r in reject_too_small(frames, grid, pairs).items():  # a 5 x 5 px frame: rejected, not matched
-        results[n] = r
-        _log_pair(frames, r)
     todo = [n for n, r in enumerate(results) if r is None]
     tasks = [PairTask(frames[pairs[n].i], frames[pairs[n].j], grid, pairs[n].window, config,
                       (stats[pairs[n].i].shadow_level, stats[pairs[n].j].shadow_level), pairs[n].i, pairs[n].j,

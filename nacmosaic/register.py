@@ -21,6 +21,7 @@ from nacmosaic.alongtrack import check_mode
 from nacmosaic.frames import Frame
 from nacmosaic.grid import MosaicGrid
 from nacmosaic.match.coherence import CoherentMatcher
+from nacmosaic.overlap import footprint
 from nacmosaic.pair_matching import CoarseFit, PairJob, coarse_fit, refine
 from nacmosaic.strip_pairs import local_rms, point_budget
 from nacmosaic.transforms import apply, check_model, estimate, rms, spread_points
@@ -197,6 +198,18 @@ def register_pair(frame_i: Frame, frame_j: Frame, grid: MosaicGrid, window, matc
     return result
 
 
+def too_small_reason(frame: Frame, grid: MosaicGrid) -> str | None:
+    """Why ``frame`` cannot be registered on ``grid`` whatever it overlaps (its footprint, in grid
+    pixels, is under :data:`MIN_WINDOW_PX` a side, e.g. a 5 x 5 px cut-out), else None. The pair's
+    window can be larger, grown by the search margin, so that check alone does not see it."""
+    fp = footprint(frame, grid)
+    w, h = fp.x1 - fp.x0, fp.y1 - fp.y0
+    if min(w, h) >= MIN_WINDOW_PX:
+        return None
+    return (f"{frame.name} is {w:.0f} x {h:.0f} px in the mosaic grid: too small to register "
+            f"(a pair needs at least {MIN_WINDOW_PX} x {MIN_WINDOW_PX} px of common ground)")
+
+
 def overlap_box(window, grid: MosaicGrid) -> tuple[int, int, int, int]:
     """The whole grid pixels (col0, row0, col1, row1) covering ``window``, clipped to the grid."""
     col0, row0 = max(int(math.floor(window.x0)), 0), max(int(math.floor(window.y0)), 0)
@@ -212,6 +225,9 @@ def _register_once(matcher, frame_i: Frame, frame_j: Frame, grid: MosaicGrid, wi
     col0, row0, col1, row1 = box
     if col1 - col0 < MIN_WINDOW_PX or row1 - row0 < MIN_WINDOW_PX:
         return PairRegistration(i, j, False, "overlap window too small")
+    small = too_small_reason(frame_i, grid) or too_small_reason(frame_j, grid)
+    if small is not None:  # not matched: too few common valid pixels would misname the problem
+        return PairRegistration(i, j, False, small)
     job = PairJob(frame_i, frame_j, grid, box, matcher, config)
     coarse = coarse_fit(job, shadow_levels)
     if coarse.empty:
