@@ -205,7 +205,7 @@ def test_eval_cli_reports_sift(tmp_path):
 def test_explain_attention_is_exact_linear_attention(tmp_path, patch_model):
     torch = pytest.importorskip("torch")
     from training.checkpoint import save_checkpoint
-    from training.explain import last_cross_layer, linear_attention_weights
+    from training.attention import last_cross_layer, linear_attention_weights
     from training.model import build_model
 
     torch.manual_seed(0)
@@ -228,9 +228,10 @@ def test_explain_attention_is_exact_linear_attention(tmp_path, patch_model):
     result, _ = run("explain", a, b, "--point", "80,64", "-o", out, "--checkpoint", ckpt, "--top", 10)
     assert result.exit_code == 0, result.output
     assert cv2.imread(str(out)) is not None
-    # without a checkpoint: the exported model's confidence row
-    result, _ = run("explain", a, b, "--point", "80,64", "-o", tmp_path / "conf.png", "--model", patch_model)
+    # without a checkpoint, a model whose manifest holds no config to rebuild: its confidence row only
+    result, lines = run("explain", a, b, "--point", "80,64", "-o", tmp_path / "conf.png", "--model", patch_model)
     assert result.exit_code == 0, result.output
+    assert any("confidence only, its manifest holds no model config" in line for line in lines), lines
     result, lines = run("explain", a, b, "--point", "900,64", "-o", tmp_path / "x.png", "--model", patch_model)
     assert result.exit_code == 1 and "--point 900,64 lies outside e0.tif" in lines[-1]
     result, lines = run("explain", a, b, "--point", "80,64", "-o", tmp_path / "x.png", "--top", 0)

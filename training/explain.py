@@ -1,130 +1,73 @@
 """``nacmosaic explain``: where the coarse transformer looks in image B for one point of image A.
 
-kornia's LoFTR uses *linear* attention, which never forms an attention matrix. Its exact
-equivalent is the normalised kernel product: with ``phi(x) = elu(x) + 1``, query ``q_i`` (from A)
-and keys ``k_j`` (from B) of one head, the weight of location j is
-``phi(q_i) . phi(k_j) / sum_j' phi(q_i) . phi(k_j')`` (linear attention is exactly this weighted
-mean of the values). :func:`linear_attention_row` computes it for the **last cross-attention layer**
-of the coarse transformer (A attending to B), averaged over heads. The figure also shows the
-**coarse confidence row** ``conf[i, :]`` (the dual-softmax of the final coarse features, which is
-what matching uses). Without a torch checkpoint only the confidence row is available (from the
-ONNX model), and the figure says so.
+The figure shows, for the coarse cell of A nearest the query point, the **cross-attention row of
+every cross layer** of the coarse transformer (A attending to B, linear attention written as its
+exact normalised kernel product, mean over heads: see :mod:`training.attention`), layer by layer,
+and the **coarse confidence row** ``conf[i, :]`` (the dual softmax of the final coarse features,
+which is what matching uses). Each attention panel gives its row's spread, ``exp(entropy)``: the
+number of cells a uniform row of the same entropy would cover. The weights come from a torch
+checkpoint (``checkpoint``) or, without one, from the exported model (``model_path``, default the
+bundled one): its torch model is rebuilt from the ONNX graphs (:func:`training.onnx_import.model_from_onnx`, no BatchNorm calibration), and
+its confidence row is checked against ONNX Runtime's on the same pair before anything is drawn.
+Without torch (the app installs without it), or for an exported model whose manifest holds no
+model config, only the ONNX confidence row is shown, and the figure and the log say so.
 
 Coordinates: the query point is (x, y) in full-resolution pixels of A, (0, 0) the centre of the
 top-left pixel; it is snapped to the nearest coarse cell (the ``COARSE_STRIDE`` px grid of the
 working image). Heat maps are drawn over image B with each cell centred on its grid pixel.
+
+This module imports torch only when it rebuilds or loads a model.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from nacbase.atomic import atomic_output, check_output_path
-from nacbase.errors import InputError, ParameterError
+from nacbase.atomic import check_output_path
+from nacbase.errors import ModelError, ParameterError
+from nacmosaic.match.dual_softmax import coarse_confidence_rows
 from nacmosaic.match.files import read_raster
+from nacmosaic.match.loftr_onnx import LoftrOnnxMatcher
 from nacmosaic.match.loftr_prepare import PreparedPair, prepare_pair
-from nacmosaic.match.options import DEFAULT_MAX_SIZE
-from training.model import COARSE_STRIDE
+from nacmosaic.match.options import DEFAULT_MAX_SIZE, LoftrOptions
+from training.explain_figure import draw_explain
 
-#: resolution of the figure (dots per inch), as the eval report's figures
-FIGURE_DPI = 110
+log = logging.getLogger(__name__)
 
-#: gamma of the heat maps' colour scale: a confident row is one hot cell among thousands near zero,
-#: and a square-root scale keeps its neighbourhood visible (the colour bar still reads in the
-#: map's own units)
-HEAT_GAMMA = 0.5
-
-
-def last_cross_layer(model) -> int:
-    """Index of the last ``cross`` layer of the coarse transformer."""
-    names = list(model.loftr_coarse.layer_names)
-    if "cross" not in names:
-        raise InputError("model has no cross-attention layer to explain")
-    return len(names) - 1 - names[::-1].index("cross")
+#: coarse cell size in working pixels: the app's copy of ``training.model.COARSE_STRIDE``, read
+#: here without importing torch
+COARSE_STRIDE = LoftrOnnxMatcher.coarse_stride
+#: largest |torch - ONNX| accepted between the rebuilt model's confidence row and ONNX Runtime's
+#: (confidences are in [0, 1]; float32 features through the same float64 dual softmax agree to
+#: 1e-5 or better with the bundled model, 3e-6 on the sample frames; a misread weight moves them by
+#: far more)
+CONF_TOLERANCE = 1e-4
+#: packages whose absence leaves explain with the ONNX confidence row only
+TORCH_PACKAGES = ("torch", "kornia", "onnx")
 
 
-@torch.no_grad()
-def linear_attention_row(model, t0: torch.Tensor, t1: torch.Tensor, query: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(attention (L,), conf (L,))`` for coarse cell ``query`` of image0 over the cells of image1.
+@dataclass
+class ExplainRows:
+    """What one explain draws: ``maps`` ``(title, (L1,) values)`` in panel order, ``primary`` the
+    index of the map whose top locations are reported (the last cross layer, else the confidence),
+    ``weights`` one line saying which weights gave them, ``conf_difference`` max |torch - ONNX| of
+    the confidence row (None when not compared) and ``seconds_rebuild`` (None when not rebuilt)."""
 
-    ``attention``: the normalised linear-attention kernel products of the last cross layer, mean over
-    heads (sums to 1). ``conf``: the model's dual-softmax confidence row.
-    """
-    idx = last_cross_layer(model)
-    layer = model.loftr_coarse.layers[idx]
-    captured = []
+    maps: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    primary: int = 0
+    weights: str = ""
+    conf_difference: float | None = None
+    seconds_rebuild: float | None = None
 
-    def grab(_module, args):
-        if not captured:  # first call of the cross step: x = image0 tokens, source = image1 tokens
-            captured.append((args[0].detach(), args[1].detach()))
-
-    handle = layer.register_forward_pre_hook(grab)
-    try:
-        conf, _, _ = model.forward_coarse(t0, t1)
-    finally:
-        handle.remove()
-    x, source = captured[0]
-    attention = linear_attention_weights(layer, x, source, query).mean(dim=1)
-    return attention.float().cpu().numpy(), conf[0, query].float().cpu().numpy()
-
-
-def linear_attention_weights(layer, x: torch.Tensor, source: torch.Tensor, query: int) -> torch.Tensor:
-    """(S, H) weights of every source token for token ``query`` of ``x`` (batch 0), per head, in one
-    kornia ``LoFTREncoderLayer``: the message of head h is exactly ``sum_j w[j, h] * v_j``."""
-    h, d = layer.nhead, layer.dim
-    q = torch.nn.functional.elu(layer.q_proj(x[:1, query:query + 1]).unflatten(-1, (h, d))) + 1   # (1, 1, H, D)
-    k = torch.nn.functional.elu(layer.k_proj(source[:1]).unflatten(-1, (h, d))) + 1                # (1, S, H, D)
-    kernel = torch.einsum("nlhd,nshd->nsh", q, k)[0]                                                # (S, H)
-    return kernel / kernel.sum(dim=0, keepdim=True)
-
-
-def _draw(out: Path, image0: np.ndarray, image1: np.ndarray, query_xy, maps: list[tuple[str, np.ndarray]],
-          grid: tuple[int, int], stride: int, extent1: tuple[int, int], top: int, caption: str) -> None:
-    """Write the PNG ``out``: working image A with the query point (x, y working px), then one panel
-    per map (``(title, (L,) values)`` over the ``grid`` of B's cells, cut to ``extent1`` rows and
-    columns) over working image B, its ``top`` strongest cells circled and the strongest starred."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import PowerNorm
-
-    fig, axes = plt.subplots(1, 1 + len(maps), figsize=(5.2 * (1 + len(maps)), 4.6))
-    axes[0].imshow(image0, cmap="gray")
-    axes[0].scatter([query_xy[0]], [query_xy[1]], s=120, marker="+", c="red", linewidths=2)
-    axes[0].set_title("A: query point", fontsize=9)
-    h1, w1 = image1.shape
-    for ax, (title, values) in zip(axes[1:], maps):
-        heat = values.reshape(grid)[: extent1[0], : extent1[1]]
-        ax.imshow(image1, cmap="gray")
-        # a cell centred on pixel stride*c covers [stride*c - stride/2, stride*c + stride/2]
-        ext = (-stride / 2, heat.shape[1] * stride - stride / 2, heat.shape[0] * stride - stride / 2, -stride / 2)
-        finite = heat[np.isfinite(heat)]
-        vmax = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
-        im = ax.imshow(heat, cmap="jet", alpha=0.5, extent=ext, interpolation="nearest",
-                       norm=PowerNorm(HEAT_GAMMA, vmin=0.0, vmax=vmax))
-        flat = np.where(np.isfinite(heat), heat, -np.inf).ravel()
-        best = np.argsort(flat)[::-1][:top]
-        ys, xs = np.divmod(best, heat.shape[1])
-        ax.scatter(xs * stride, ys * stride, s=14, facecolors="none", edgecolors="white", linewidths=0.8)
-        ax.scatter(xs[:1] * stride, ys[:1] * stride, s=160, marker="*", facecolors="yellow", edgecolors="black",
-                   linewidths=0.8)
-        ax.set_xlim(-0.5, w1 - 0.5)
-        ax.set_ylim(h1 - 0.5, -0.5)
-        ax.set_title(f"B: {title} (top {len(best)} circled, peak {flat[best[0]]:.3g} starred)", fontsize=9)
-        fig.colorbar(im, ax=ax, fraction=0.035)
-    for ax in axes:
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.suptitle(caption, fontsize=9)
-    fig.tight_layout()
-    with atomic_output(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
-    plt.close(fig)
+    @property
+    def has_attention(self) -> bool:
+        """Whether attention rows came with the confidence row (only the confidence: no torch)."""
+        return len(self.maps) > 1
 
 
 def query_cell(pair: PreparedPair, scale: tuple[float, float], point: tuple[float, float]) -> tuple[int, int]:
@@ -138,27 +81,70 @@ def query_cell(pair: PreparedPair, scale: tuple[float, float], point: tuple[floa
     return col, row
 
 
-def _maps(pair: PreparedPair, query: int, checkpoint, model_path, max_size: int):
-    """``(maps, source)``: the (title, (L,) values) rows to draw for image0 cell ``query`` and what
-    they come from (the checkpoint's file name or the ONNX model's)."""
-    maps: list[tuple[str, np.ndarray]] = []
-    if checkpoint is not None:
-        from training.checkpoint import load_checkpoint
+def effective_cells(weights: np.ndarray) -> float:
+    """``exp(entropy)`` of a row of weights that sums to 1: the number of cells a uniform row of the
+    same spread would cover (1 = all weight on one cell, L = uniform over L cells)."""
+    w = np.asarray(weights, np.float64)
+    w = w[w > 0]
+    return float(np.exp(-(w * np.log(w)).sum()))
 
-        model, _ = load_checkpoint(checkpoint)
-        attention, conf = linear_attention_row(model, torch.from_numpy(pair.tensor0), torch.from_numpy(pair.tensor1),
-                                               query)
-        maps.append((f"cross-attention, layer {last_cross_layer(model)}", attention))
-        source = Path(checkpoint).name
-    else:
-        from nacmosaic.match.loftr_onnx import LoftrOnnxMatcher
-        from nacmosaic.match.options import LoftrOptions
 
-        matcher = LoftrOnnxMatcher(model_path, LoftrOptions(max_size=max_size))
-        conf = matcher.coarse_confidence(pair, query)
-        source = matcher.manifest.path.name + " (no checkpoint: confidence only)"
-    maps.append(("coarse confidence row", conf))
-    return maps, source
+def torch_rows(model, pair: PreparedPair, query: int) -> ExplainRows:
+    """Attention rows of every cross layer and the confidence row of torch ``model`` for image0
+    cell ``query``; the confidence goes through the app's dual softmax, as the ONNX row does."""
+    import torch
+
+    from training.attention import attention_rows
+
+    rows, coarse = attention_rows(model, torch.from_numpy(pair.tensor0), torch.from_numpy(pair.tensor1), query)
+    out = ExplainRows()
+    for k, (idx, row) in enumerate(rows):
+        out.maps.append((f"cross-attention {k + 1}/{len(rows)} (coarse layer {idx}, A->B)\nmean of "
+                         f"{model.loftr_coarse.layers[idx].nhead} heads, spread {effective_cells(row):.0f}/"
+                         f"{row.size} cells", row))
+    out.primary = len(rows) - 1
+    out.maps.append(("coarse confidence row (dual softmax)", coarse_confidence_rows(coarse, [query])[0]))
+    return out
+
+
+def _onnx_rows(pair: PreparedPair, query: int, matcher: LoftrOnnxMatcher) -> ExplainRows:
+    """Rows for an exported model: rebuilt in torch when torch is there and the manifest holds a
+    config (its confidence row checked against ONNX Runtime's), else the ONNX confidence row only."""
+    name = matcher.manifest.path.name
+    onnx_conf = matcher.coarse_confidence(pair, query)
+    reason = None if matcher.manifest.config else "its manifest holds no model config to rebuild"
+    if reason is None:
+        try:
+            from training.attention import rebuild_from_onnx
+
+            model, seconds = rebuild_from_onnx(matcher.manifest.path)  # the manifest the ONNX row came from
+        except ImportError as err:
+            package = (err.name or "").split(".")[0]
+            if package not in TORCH_PACKAGES:
+                raise
+            reason = f"{package} is not installed (pip install -e '.[train]' for the attention)"
+    if reason is not None:
+        return ExplainRows([("coarse confidence row (dual softmax)", onnx_conf)],
+                           weights=f"{name} (ONNX): confidence only, {reason}")
+    rows = torch_rows(model, pair, query)
+    diff = float(np.abs(rows.maps[-1][1] - onnx_conf).max())
+    if diff > CONF_TOLERANCE:
+        raise ModelError(f"{matcher.manifest.path}: the torch model rebuilt from its ONNX graphs gives a confidence "
+                         f"row {diff:.2g} away from ONNX Runtime's (tolerance {CONF_TOLERANCE:g})")
+    rows.conf_difference, rows.seconds_rebuild = diff, seconds
+    rows.weights = (f"{name} ({matcher.manifest.name}) rebuilt in torch from its ONNX graphs in {seconds:.1f} s; "
+                    f"torch confidence row = ONNX's to {diff:.1g}")
+    return rows
+
+
+def _checkpoint_rows(pair: PreparedPair, query: int, checkpoint) -> ExplainRows:
+    """Rows of the torch checkpoint ``checkpoint``, as it is (no ONNX to compare with)."""
+    from training.checkpoint import load_checkpoint
+
+    model, _ = load_checkpoint(checkpoint)
+    rows = torch_rows(model, pair, query)
+    rows.weights = f"{Path(checkpoint).name} (torch checkpoint)"
+    return rows
 
 
 def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[float, float],
@@ -166,11 +152,14 @@ def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[flo
             max_size: int = DEFAULT_MAX_SIZE, top: int = 50, overwrite: bool = False) -> dict:
     """Write the attention figure for ``point`` (x, y full-resolution pixels of ``path0``).
 
-    With ``checkpoint`` (a torch checkpoint): linear-attention weights of the last coarse cross layer
-    and the confidence row; without: the confidence row of the ONNX model (``model_path`` or the
-    bundled one). Returns the query cell, its working-image position and the top locations in
-    ``path1`` (full-resolution pixels). ``max_size`` defaults to ``nacmosaic match``'s, so the figure
-    shows the working image that matching used."""
+    With ``checkpoint`` (a torch checkpoint) its weights are explained; without, the exported model
+    ``model_path`` (None: the bundled one) rebuilt in torch, or only its ONNX confidence row when
+    torch is missing (see the module docstring). ``max_size`` defaults to ``nacmosaic match``'s, so
+    the figure shows the working image that matching used. Returns the query cell (col, row), its
+    working-image position, the top locations in ``path1`` (full-resolution (x, y) pixels) and
+    values of the last cross layer's attention (else of the confidence), ``rows`` {title: (L1,)
+    values over the padded grid}, ``grid``, ``weights`` (the line the figure shows),
+    ``conf_difference`` and ``seconds_rebuild``."""
     out = check_output_path(out, [path0, path1], overwrite)
     if top < 1:
         raise ParameterError("top", f"must be at least 1 (got {top})")
@@ -181,17 +170,25 @@ def explain(path0: str | os.PathLike, path1: str | os.PathLike, point: tuple[flo
     if not (-0.5 <= x < w0 - 0.5 and -0.5 <= y < h0 - 0.5):
         raise ParameterError("point", f"{x:g},{y:g} lies outside {Path(path0).name} ({w0}x{h0} pixels)")
     stride = COARSE_STRIDE
-    pair = prepare_pair(a.data, b.data, a.mask, b.mask, max_size=max_size, stride=stride)
+    matcher = None if checkpoint is not None else LoftrOnnxMatcher(model_path, LoftrOptions(max_size=max_size))
+    pair = prepare_pair(a.data, b.data, a.mask, b.mask, max_size=max_size, stride=stride,
+                        fixed_hw=None if matcher is None else matcher.fixed_hw)
     col, row = query_cell(pair, a.scale, point)
-    maps, source = _maps(pair, row * pair.grid[1] + col, checkpoint, model_path, max_size)
+    query = row * pair.grid[1] + col
+    rows = (_checkpoint_rows(pair, query, checkpoint) if matcher is None
+            else _onnx_rows(pair, query, matcher))
+    log.log(logging.INFO if rows.has_attention else logging.WARNING, "explain: weights %s", rows.weights)
     img0 = pair.tensor0[0, 0, : pair.extent0[0] * stride, : pair.extent0[1] * stride]
     img1 = pair.tensor1[0, 0, : pair.extent1[0] * stride, : pair.extent1[1] * stride]
-    caption = f"{Path(path0).name} ({x:g}, {y:g}) -> {Path(path1).name}; {source}"
-    _draw(out, img0, img1, (col * stride, row * stride), maps, pair.grid, stride, pair.extent1, top, caption)
-    first = maps[0][1].reshape(pair.grid)[: pair.extent1[0], : pair.extent1[1]]
+    caption = f"{Path(path0).name} ({x:g}, {y:g}) -> {Path(path1).name}\nweights: {rows.weights}"
+    draw_explain(out, img0, img1, (col * stride, row * stride), rows.maps, pair.grid, stride, pair.extent1, top,
+                 caption)
+    first = rows.maps[rows.primary][1].reshape(pair.grid)[: pair.extent1[0], : pair.extent1[1]]
     best = np.argsort(first.ravel())[::-1][:top]
     rr, cc = np.divmod(best, first.shape[1])
     bx, by = b.scale[0] * pair.scale1[0], b.scale[1] * pair.scale1[1]
     locations = np.stack([(cc * stride + 0.5) * bx - 0.5, (rr * stride + 0.5) * by - 0.5], axis=1)
     return {"query_cell": (col, row), "query_working_xy": (col * stride, row * stride),
-            "top_locations": locations, "top_values": first.ravel()[best], "maps": [m[0] for m in maps]}
+            "top_locations": locations, "top_values": first.ravel()[best], "maps": [m[0] for m in rows.maps],
+            "rows": dict(rows.maps), "grid": pair.grid, "weights": rows.weights,
+            "conf_difference": rows.conf_difference, "seconds_rebuild": rows.seconds_rebuild}

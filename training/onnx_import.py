@@ -175,9 +175,11 @@ def _graph_tensors(path: Path, model: nn.Module) -> tuple[dict[str, np.ndarray],
 
 @torch.no_grad()
 def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray, np.ndarray]],
-                         images: Tensor) -> None:
+                         images: Tensor | None) -> None:
     """Split each folded convolution into conv + BatchNorm, then re-centre every BatchNorm on the
-    statistics of its input over ``images`` (N, 1, H, W) float32 [0, 1] (see the module docstring)."""
+    statistics of its input over ``images`` (N, 1, H, W) float32 [0, 1] (see the module docstring).
+    ``images`` None stops after the split: identity BatchNorms carrying the folded bias, the exact
+    eval-mode network (inference only)."""
     mods = dict(model.named_modules())
     bn_of = _batchnorm_after(model, list(folded))
     for conv_path, (weight, bias) in folded.items():
@@ -188,6 +190,8 @@ def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray
         bn.running_var.fill_(1.0 - bn.eps)
         bn.weight.fill_(1.0)
         bn.bias.copy_(torch.from_numpy(np.array(bias)))
+    if images is None:
+        return
     norms = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
     sums = {id(m): [0.0, 0.0, 0] for m in norms}
 
@@ -223,11 +227,14 @@ def _calibrate_batchnorm(model: LoFTRMatcher, folded: dict[str, tuple[np.ndarray
         bn.running_var.copy_(var.float())
 
 
-def model_from_onnx(init: str | os.PathLike, calibration: Tensor, expect_config: str | None = None) -> LoFTRMatcher:
+def model_from_onnx(init: str | os.PathLike, calibration: Tensor | None, expect_config: str | None = None) -> LoFTRMatcher:
     """A torch model (eval mode) with the weights of an exported model.
 
     ``init``: :data:`BUNDLED`, a manifest (``*.json``), one of its graphs or a folder holding one.
-    ``calibration``: (N, 1, H, W) float32 [0, 1] training-like images for the BatchNorm statistics.
+    ``calibration``: (N, 1, H, W) float32 [0, 1] training-like images for the BatchNorm statistics,
+    or None for inference only (``nacmosaic explain``): the eval-mode network is exact either way,
+    and None skips the backbone passes, but its BatchNorms are identities that training mode would
+    replace by batch statistics, so a model meant for training needs calibration images.
     ``expect_config``: a config name the manifest's config must equal (checked before any work).
     Raises :class:`ModelError` if the graphs do not fit their config, the config is not
     ``expect_config``, or the rebuilt model differs from ONNX Runtime by more than

@@ -1,6 +1,6 @@
 """CLI commands of the match stage: ``match`` (two images -> correspondences CSV) and ``explain``
-(where the coarse transformer looks). ``explain`` needs the training extras (torch) and imports
-them lazily."""
+(where the coarse transformer looks). ``explain`` imports the training code lazily: it needs
+matplotlib, and torch for the attention (without torch it shows the ONNX confidence row only)."""
 
 from __future__ import annotations
 
@@ -104,16 +104,19 @@ def explain_cmd(
     image1: Path = typer.Argument(..., help="Image B."),
     point: str = typer.Option(..., "--point", help="Query point X,Y in A (full-resolution pixels)."),
     output: Path = typer.Option(..., "--output", "-o", help="Attention picture (PNG)."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Torch checkpoint: shows the "
-                                              "last cross-attention layer's weights and the confidence row."),
-    model: Optional[Path] = typer.Option(None, "--model", help="Without --checkpoint: exported model whose "
-                                         "confidence row is shown (default: the bundled model)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Torch checkpoint whose weights "
+                                              "are explained: every coarse cross-attention layer's weights "
+                                              "and the confidence row."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Without --checkpoint: exported model (default: "
+                                         "the bundled one), rebuilt in torch from its ONNX graphs for the "
+                                         "same figure; without torch only its confidence row is shown."),
     max_size: int = typer.Option(DEFAULT_MAX_SIZE, "--max-size", help="Longest working side in pixels (as in "
                                  "match)."),
     top: int = typer.Option(50, "--top", help="Number of strongest locations to mark."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing picture."),
 ) -> None:
-    """Show where the coarse transformer looks in B for one point of A."""
+    """Show where the coarse transformer looks in B for one point of A: the cross-attention of each
+    coarse layer and the confidence row (the log's last line says which weights gave them)."""
     from training.explain import explain
 
     explain(image0, image1, _parse_point(point), output, checkpoint=checkpoint, model_path=model,
