@@ -16,7 +16,10 @@ error vectors (x, y) of the matches within 3 px, in pixels. Cases:
 - ``noise on image1``: identical illumination, Gaussian noise of ``--noise`` DN (of 255) on image1
   only, as when one frame is noisier;
 - ``el 3 vs 1``: same azimuth, lower sun in image1 (longer shadows);
-- ``az 90`` / ``az 180``: azimuth differences at elevation 3, offset (1.3, -0.6) px.
+- ``az 90`` / ``az 180``: azimuth differences at elevation 3, offset (1.3, -0.6) px;
+- with ``--real IMAGE`` (a real NAC crop, e.g. the ISIS test cube
+  ``tests/fixtures/real-lroc/M143947267L.cal.echo.crop.cub``): the crop against itself, offsets 0
+  and 0.5 px (resampled as the renders), with its own radiometry and noise.
 """
 
 from __future__ import annotations
@@ -59,16 +62,33 @@ def case_pair(heights, sun0, sun1, shift, size, noise1=0.0, seed=0):
     return np.clip(im0, 0, 255), np.clip(im1, 0, 255), (-sx, -sy)
 
 
+def real_pairs(path: str) -> list[tuple]:
+    """The cases of a real image against itself: offsets 0 and 0.5 px, both crops resampled by half
+    the offset each (bicubic), values stretched to 0-255 by the 0.1-99.9 percentiles."""
+    from nacmosaic.match.files import read_raster
+
+    data = read_raster(path).data.astype(np.float32)
+    lo, hi = np.nanpercentile(data, [0.1, 99.9])
+    image = np.clip((np.nan_to_num(data, nan=lo) - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.float32)
+    size = min(image.shape) - 8
+    out = []
+    for s in (0.0, 0.5):
+        im0 = shifted(image, 4 - s / 2, 4 - s / 2, size)
+        im1 = shifted(image, 4 + s / 2, 4 + s / 2, size)
+        out.append((f"real {Path(path).name} vs itself, shift {s:g}", np.clip(im0, 0, 255), np.clip(im1, 0, 255), (-s, -s)))
+    return out
+
+
 def measure(matcher, im0, im1, truth) -> dict:
     m = matcher.match(im0, im1)
     if len(m) == 0:
-        return {"matches": 0, "ra1": 0.0, "ra5": 0.0, "bias": (float("nan"), float("nan"))}
+        return {"matches": 0, "ra1": 0.0, "ra5": 0.0, "median": float("nan"), "bias": (float("nan"), float("nan"))}
     err = m.points1 - m.points0 - np.asarray(truth)
     dist = np.linalg.norm(err, axis=1)
     near = dist < 3.0
     bias = np.median(err[near], axis=0) if near.any() else np.array([np.nan, np.nan])
     return {"matches": len(m), "ra1": 100 * float(np.mean(dist < 1)), "ra5": 100 * float(np.mean(dist < 5)),
-            "bias": (float(bias[0]), float(bias[1]))}
+            "median": float(np.median(dist)), "bias": (float(bias[0]), float(bias[1]))}
 
 
 def main(argv=None) -> int:
@@ -77,6 +97,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dem-seed", type=int, default=2000, help="procedural DEM seed (2000 = the unseen eval map)")
     ap.add_argument("--size", type=int, default=384, help="crop side in pixels")
     ap.add_argument("--noise", type=float, default=2.0, help="noise std on image1 in the noise case (DN of 255)")
+    ap.add_argument("--real", help="a real single-band image (NAC crop) to match against itself")
     args = ap.parse_args(argv)
     from synth.dem import generate_dem
     from training.evaluation.specs import make_matcher
@@ -93,9 +114,11 @@ def main(argv=None) -> int:
         ("az 180", (0, 3), (180, 3), (1.3, -0.6), 0.0),
     ]
     pairs = [(name, *case_pair(heights, s0, s1, shift, args.size, noise)) for name, s0, s1, shift, noise in cases]
+    if args.real:
+        pairs += real_pairs(args.real)
     print(f"DEM seed {args.dem_seed}, {args.size} px crops; bias = median error (x, y) px of matches within 3 px")
-    print("| matcher | case | matches | RA-1 % | RA-5 % | bias x | bias y |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+    print("| matcher | case | matches | RA-1 % | RA-5 % | median error px | bias x | bias y |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for spec in args.matcher or ["loftr"]:
         matcher, note = make_matcher(spec)
         if matcher is None:
@@ -103,7 +126,7 @@ def main(argv=None) -> int:
             continue
         for name, im0, im1, truth in pairs:
             r = measure(matcher, im0, im1, truth)
-            print(f"| {spec} | {name} | {r['matches']} | {r['ra1']:.1f} | {r['ra5']:.1f} | "
+            print(f"| {spec} | {name} | {r['matches']} | {r['ra1']:.1f} | {r['ra5']:.1f} | {r['median']:.3f} | "
                   f"{r['bias'][0]:+.2f} | {r['bias'][1]:+.2f} |", flush=True)
     return 0
 

@@ -59,9 +59,9 @@ def _log_handler() -> logging.Handler:
 
 
 def _register_commands() -> None:
-    from nacmosaic.cli import build, evaluate, inspect, match, synth, train
+    from nacmosaic.cli import build, evaluate, inspect, match, refine, synth, train
 
-    for module in (synth, train, match, evaluate, build, inspect):
+    for module in (synth, train, refine, match, evaluate, build, inspect):
         module.register(app)
 
 

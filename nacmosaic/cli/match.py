@@ -76,6 +76,9 @@ def match_cmd(
     grid_shifts: int = typer.Option(1, "--grid-shifts", help="LoFTR: match on the coarse grid at 1, 2 or 4 "
                                     "half-cell shifts and pool the matches (4 = a 4 px grid: about four "
                                     "times the matches and the time; for dark pairs short of matches)."),
+    refine: bool = typer.Option(True, "--refine/--no-refine", help="LoFTR: move each match by the model's "
+                                "full-resolution refinement stage where the model has one (default) and "
+                                "the stage is sure of the correction."),
     coherent: bool = typer.Option(True, "--coherent/--all-matches", help="Keep only the matches whose "
                                   "displacement at least half of their nearest matches share (default; the "
                                   "neighbourhood grows with the grid shifts), or every match the matcher "
@@ -92,7 +95,7 @@ def match_cmd(
     try:
         match_files(image0, image1, output, matcher=matcher, model=model, max_size=max_size, band=bands,
                     plot=plot, overwrite=overwrite, threshold=threshold, two_way_fine=two_way_fine,
-                    max_fine_std=max_fine_std, coherent=coherent, grid_shifts=grid_shifts)
+                    max_fine_std=max_fine_std, coherent=coherent, grid_shifts=grid_shifts, refine=refine)
     except KeyboardInterrupt:
         # outputs are written atomically: an interrupted match leaves none; it keeps no partial work
         typer.echo("interrupted: nothing was written; run the same command again to match", err=True)

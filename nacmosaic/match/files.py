@@ -170,11 +170,12 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
                 matcher: str = "loftr", model: str | os.PathLike | None = None, max_size: int = DEFAULT_MAX_SIZE,
                 band: int | tuple[int | None, int | None] | None = None, plot: str | os.PathLike | None = None,
                 overwrite: bool = False, threshold: float | None = None, two_way_fine: bool = False,
-                max_fine_std: float | None = None, coherent: bool = True, grid_shifts: int = 1) -> Matches:
+                max_fine_std: float | None = None, coherent: bool = True, grid_shifts: int = 1,
+                refine: bool = True) -> Matches:
     """Match two raster files and write the CSV (and ``plot`` picture); returns the full-resolution
     :class:`Matches`. ``matcher``: ``loftr``, ``sift``, ``onnx:PATH`` or any registered name;
-    ``model`` overrides the LoFTR model path; ``threshold``, ``two_way_fine``, ``max_fine_std``
-    and ``grid_shifts`` set the LoFTR matcher's :class:`~nacmosaic.match.options.LoftrOptions`
+    ``model`` overrides the LoFTR model path; ``threshold``, ``two_way_fine``, ``max_fine_std``,
+    ``grid_shifts`` and ``refine`` set the LoFTR matcher's :class:`~nacmosaic.match.options.LoftrOptions`
     (an error for another matcher); ``band``: the 1-based band of both files, or one per file
     (``(band0, band1)``, None = the default choice); ``coherent`` drops the matches their neighbours do not
     support (:mod:`nacmosaic.match.coherence`, tolerances in working-image pixels). Images larger
@@ -185,7 +186,7 @@ def match_files(path0: str | os.PathLike, path1: str | os.PathLike, out_csv: str
     if max_size < MIN_READ_SIZE:
         raise ParameterError("max_size", f"must be at least {MIN_READ_SIZE} pixels (got {max_size})")
     options = LoftrOptions(max_size=max_size, threshold=threshold, two_way_fine=two_way_fine,
-                           max_fine_std=max_fine_std, grid_shifts=grid_shifts)
+                           max_fine_std=max_fine_std, grid_shifts=grid_shifts, refine=refine)
     m = _file_matcher(matcher, model, options, coherent)  # model errors before any reading
     band0, band1 = band if isinstance(band, tuple) else (band, band)
     a = read_raster(path0, band0, max_size)

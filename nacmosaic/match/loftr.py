@@ -82,6 +82,7 @@ class LoftrPipeline(MatcherBase):
     fine_window = 5
     coarse_offset = 0.0
     fixed_hw: tuple[int, int] | None = None  # set by graphs exported with static input shapes
+    refiner = None  # a PatchRefiner when the model has a full-resolution refinement stage
     chunk = DEFAULT_CHUNK  # similarity rows held at once by the numpy dual softmax
 
     def __init__(self, options: LoftrOptions, model_threshold: float, model_border_rm: int) -> None:
@@ -191,6 +192,8 @@ class LoftrPipeline(MatcherBase):
                 "working_shape": tuple(pair.tensor0.shape[2:])}
         if self.options.max_fine_std is not None:
             info["fine_std_dropped"] = sum(p[3].get("fine_std_dropped", 0) for p in parts)
+        if "refined" in parts[0][3]:
+            info["refined"] = sum(p[3]["refined"] for p in parts)
         if len(parts) > 1:
             info["grid_shifts"] = len(parts)
         info.update(seconds=time.perf_counter() - t_start,
@@ -220,6 +223,10 @@ class LoftrPipeline(MatcherBase):
         p0 = cell_centres(i_ids, wc, self.coarse_stride, self.coarse_offset)
         half = (self.fine_window // 2) * self.fine_stride
         p1 = cell_centres(j_ids, wc, self.coarse_stride, self.coarse_offset) + offsets * half
+        if self.refiner is not None and self.options.refine:
+            refined = self.refiner.refine(pair.tensor0[0, 0], pair.tensor1[0, 0], p0, p1)
+            p1 = refined.points1
+            info["refined"] = int(np.count_nonzero(refined.accepted))
         keep = np.isfinite(p1).all(axis=1)
         xy = np.round(np.nan_to_num(p1)).astype(int)
         h, w = pair.valid1.shape

@@ -31,6 +31,7 @@ from nacmosaic.match.manifest import (
     read_model_manifest,
 )
 from nacmosaic.match.options import LoftrOptions
+from nacmosaic.match.refine import PatchRefiner
 
 
 class LoftrOnnxMatcher(LoftrPipeline):
@@ -73,6 +74,8 @@ class LoftrOnnxMatcher(LoftrPipeline):
         shape = self._coarse.get_inputs()[0].shape
         if len(shape) == 4 and all(isinstance(d, int) and d > 0 for d in shape[2:]):
             self.fixed_hw = (int(shape[2]), int(shape[3]))
+        if m.refine is not None:
+            self.refiner = _refiner(m, providers)
 
     @staticmethod
     def _session(ort, path: Path, providers: list[str]):
@@ -114,6 +117,18 @@ class LoftrOnnxMatcher(LoftrPipeline):
             if name.endswith("0") and name[:-1] + "1" in state:
                 swapped[name], swapped[name[:-1] + "1"] = state[name[:-1] + "1"], state[name]
         return swapped
+
+
+def _refiner(m: ModelManifest, providers: list[str]) -> PatchRefiner:
+    """The manifest's refinement stage with its recorded settings (defaults where it records none)."""
+    settings = m.refine_settings
+    try:
+        patch = int(settings["patch"])
+        extra = {k: type_(settings[k]) for k, type_ in (("max_scale_px", float), ("max_correction_px", float),
+                                                         ("iterations", int)) if k in settings}
+    except (KeyError, TypeError, ValueError):
+        raise ModelError(f"{m.path}: refine entry lacks a valid patch size or setting") from None
+    return PatchRefiner(m.refine, patch, providers=providers, **extra)
 
 
 @register_matcher("loftr")

@@ -34,7 +34,7 @@ COARSE_OUTPUT_FEATURES = "features"
 #: bytes read at a time when hashing a graph
 _HASH_CHUNK = 1 << 20
 #: manifest keys that become fields of their own rather than :attr:`ModelManifest.meta`
-_OWN_KEYS = ("coarse", "fine", "config")
+_OWN_KEYS = ("coarse", "fine", "config", "refine")
 
 
 def sha256_file(path: str | os.PathLike) -> str:
@@ -66,6 +66,9 @@ class ModelManifest:
     in (x, y) pixels, (0, 0) the centre of the top-left pixel). ``threshold`` is the default
     dual-softmax confidence threshold; ``border_rm`` the coarse cells dropped at each edge.
     ``meta``: every other key of the manifest (``coarse_output``, ``coarse_temperature``, ...).
+    ``refine`` / ``refine_sha256`` / ``refine_settings``: the optional full-resolution refinement
+    graph (:mod:`nacmosaic.match.refine`) and its entry's other keys (``patch``, acceptance
+    settings); None / {} for a model without one.
     """
 
     path: Path
@@ -82,10 +85,16 @@ class ModelManifest:
     name: str = "loftr"
     config: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    refine: Path | None = None
+    refine_sha256: str | None = None
+    refine_settings: dict = field(default_factory=dict)
 
     def verify(self) -> None:
-        """Check both graphs against their recorded sha256 (ModelError on mismatch)."""
-        for graph, digest in ((self.coarse, self.coarse_sha256), (self.fine, self.fine_sha256)):
+        """Check every graph against its recorded sha256 (ModelError on mismatch)."""
+        graphs = [(self.coarse, self.coarse_sha256), (self.fine, self.fine_sha256)]
+        if self.refine is not None:
+            graphs.append((self.refine, self.refine_sha256))
+        for graph, digest in graphs:
             if digest is None:
                 raise ModelError(f"{self.path}: manifest records no sha256 for {graph.name}")
             verify_sha256(graph, digest)
@@ -119,6 +128,8 @@ def read_model_manifest(path: str | os.PathLike) -> ModelManifest:
     coarse, coarse_sha = _graph_entry(data, "coarse", p)
     fine, fine_sha = _graph_entry(data, "fine", p)
     config = data.get("config") if isinstance(data.get("config"), dict) else {}
+    refine, refine_sha = _graph_entry(data, "refine", p) if data.get("refine") is not None else (None, None)
+    refine_settings = {k: v for k, v in (data.get("refine") or {}).items() if k not in ("file", "sha256")}
     defaults = ModelManifest(p, coarse, fine, None, None)
     try:
         return ModelManifest(
@@ -132,6 +143,7 @@ def read_model_manifest(path: str | os.PathLike) -> ModelManifest:
             name=str(data.get("name") or p.stem),
             config=config,
             meta={k: v for k, v in data.items() if k not in _OWN_KEYS},
+            refine=refine, refine_sha256=refine_sha, refine_settings=refine_settings,
         )
     except (TypeError, ValueError) as err:
         raise ModelError(f"{p}: bad value in model manifest ({err})") from None

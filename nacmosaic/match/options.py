@@ -21,6 +21,15 @@ DEFAULT_MAX_FINE_STD = 0.9
 DENSE_MAX_FINE_STD = 0.7
 #: the coarse-grid shifts of the dense variant (eval's ``+dense``, build's retry): a 4 px grid
 DENSE_GRID_SHIFTS = 4
+#: the refinement stage's acceptance (:mod:`nacmosaic.match.refine`): the largest Laplace scale
+#: (px) the network may give a correction that is taken; chosen on the validation patches of an
+#: unseen DEM (see the model card)
+DEFAULT_REFINE_MAX_SCALE_PX = 0.5
+#: a refinement correction longer than this (px) means the two patches show different ground: the
+#: fine stage's error is far smaller than a patch
+DEFAULT_REFINE_MAX_CORRECTION_PX = 4.0
+#: refinement passes over the matches (a second starts from the corrected point)
+DEFAULT_REFINE_ITERATIONS = 1
 #: the grid-shift counts the pipeline implements: the unshifted grid, plus the diagonal half-cell
 #: shift, plus the right and down ones
 GRID_SHIFT_CHOICES = (1, 2, 4)
@@ -42,7 +51,9 @@ class LoftrOptions:
     None = the model's. ``two_way_fine``: refine each match both ways and take the
     inverse-variance mean. ``max_fine_std``: drop the matches whose fine heat map has a larger std
     (half-window units, the larger of both ways'); None keeps them all. ``grid_shifts``: match on
-    the coarse grid at 1, 2 or 4 half-cell shifts and pool the matches.
+    the coarse grid at 1, 2 or 4 half-cell shifts and pool the matches. ``refine``: move each
+    match by the model's full-resolution refinement stage where the model has one
+    (:mod:`nacmosaic.match.refine`; a model without it ignores the setting).
     """
 
     max_size: int = DEFAULT_MAX_SIZE
@@ -51,11 +62,12 @@ class LoftrOptions:
     two_way_fine: bool = False
     max_fine_std: float | None = None
     grid_shifts: int = 1
+    refine: bool = True
 
     def __post_init__(self) -> None:
         # plain Python values, whatever numeric types the caller passed (numpy ints, CLI floats)
         for name, kind in (("max_size", int), ("threshold", float), ("border_rm", int), ("two_way_fine", bool),
-                           ("max_fine_std", float), ("grid_shifts", int)):
+                           ("max_fine_std", float), ("grid_shifts", int), ("refine", bool)):
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, kind(value))
