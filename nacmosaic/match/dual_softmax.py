@@ -19,6 +19,9 @@ from nacbase.errors import ParameterError
 
 #: rows of the similarity matrix held at once: 1024 x 16384 float32 cells is 64 MB per temporary
 DEFAULT_CHUNK = 1024
+#: a column sum (relative to the chunk's largest row maximum) below this is recomputed directly:
+#: far above float32's smallest normal (1e-38), so the products that formed it kept their digits
+_COLUMN_SUM_FLOOR = 1e-20
 #: chunks processed at once (numpy's elementwise exp runs on one core and releases the GIL); peak
 #: memory of the dual softmax is about 3 * workers * chunk * L1 * 4 bytes
 DEFAULT_WORKERS = max(1, min(2, os.cpu_count() or 1))
@@ -60,14 +63,34 @@ def _map_chunks(fn, n_rows: int, chunk: int, workers: int):
         return list(pool.map(lambda span: fn(*span), spans))
 
 
+def _row_and_column_lse(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column log-sum-exp of one chunk from one exponential: with ``e = exp(S - m_row)``
+    the column sums are ``sum_i e_ij exp(m_i - M)`` (``M`` the chunk's largest row maximum), one
+    matrix-vector product. Columns whose sum that way falls below :data:`_COLUMN_SUM_FLOOR`
+    (every entry far below the chunk's maximum, where float32 would lose them) are summed
+    directly."""
+    work = np.empty_like(s)
+    m = s.max(axis=1)
+    np.subtract(s, m[:, None], out=work)
+    np.exp(work, out=work)
+    lse_row = m.astype(np.float64) + np.log(work.sum(axis=1, dtype=np.float64))
+    top = float(m.max())
+    weights = np.exp(m.astype(np.float64) - top)
+    col_sum = weights.astype(np.float32) @ work
+    with np.errstate(divide="ignore"):  # a zero sum is one of the columns recomputed below
+        lse_col = top + np.log(col_sum.astype(np.float64))
+    low = np.flatnonzero(~(col_sum >= _COLUMN_SUM_FLOOR))
+    if len(low):
+        lse_col[low] = _logsumexp(s[:, low], 0, np.empty((s.shape[0], len(low)), s.dtype))
+    return lse_row, lse_col
+
+
 def dual_softmax_lse(coarse: CoarseFeatures, chunk: int = DEFAULT_CHUNK,
                      workers: int = DEFAULT_WORKERS) -> tuple[np.ndarray, np.ndarray]:
     """Per-row and per-column log-sum-exp of the similarity, float64 (L0,) and (L1,), computed
     ``chunk`` rows at a time (columns accumulated with ``logaddexp``)."""
     def one(start, stop):
-        s = _similarity(coarse, start, stop)
-        work = np.empty_like(s)
-        return _logsumexp(s, 1, work), _logsumexp(s, 0, work)
+        return _row_and_column_lse(_similarity(coarse, start, stop))
 
     parts = _map_chunks(one, coarse.feat0.shape[0], chunk, workers)
     lse_col = np.full(coarse.feat1.shape[0], -np.inf, np.float64)
