@@ -42,6 +42,24 @@ def test_patches_sample_sub_pixel_positions_and_views():
     assert np.allclose(turned, 20.25 - g[:, None] + 100.0 * (15.5 + g[None, :]), atol=1e-3)
 
 
+def test_patches_are_exact_bilinear_samples_and_nan_where_the_point_is_not():
+    from scipy.ndimage import map_coordinates
+
+    rng = np.random.default_rng(1)
+    image = rng.random((40, 50)).astype(np.float32)
+    centres = np.array([[20.013, 15.49], [30.7, 22.001], [np.nan, 3.0]])  # not on OpenCV's 1/32 px grid
+    g = patch_offsets(7)
+    gx, gy = np.meshgrid(g, g)
+    turn = np.array([[np.cos(0.1), -np.sin(0.1)], [np.sin(0.1), np.cos(0.1)]])
+    for jac in (None, turn):
+        patches = extract_patches(image, centres, 7, jac)
+        for patch, (cx, cy) in zip(patches[:2], centres[:2]):
+            ox, oy = (gx, gy) if jac is None else (turn[0, 0] * gx + turn[0, 1] * gy, turn[1, 0] * gx + turn[1, 1] * gy)
+            ref = map_coordinates(image.astype(np.float64), [cy + oy, cx + ox], order=1)
+            assert np.abs(patch - ref).max() < 1e-6
+        assert np.isnan(patches[2]).all()
+
+
 def test_training_patches_carry_the_correction_back_to_the_point():
     cfg = RefineDataConfig(region=64, augment=None, view_change_prob=0.0, same_sun_prob=0.0)
     patches, corrections = RefinePatchSource([ramp_maps()], cfg).sample(np.random.default_rng(3), 4, 16, augment=False)

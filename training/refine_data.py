@@ -50,12 +50,22 @@ class RefineDataConfig:
     augment: AugmentConfig | None = NAC_AUGMENT
 
 
-def _view_jacobians(rng: np.random.Generator, n: int, cfg: RefineDataConfig) -> np.ndarray:
-    turn = np.where(rng.random(n) < cfg.view_change_prob, 1.0, 0.0)
-    angle = np.deg2rad(rng.uniform(-cfg.rotation_deg, cfg.rotation_deg, n)) * turn
-    scale = 1.0 + (rng.uniform(*cfg.scale, n) - 1.0) * turn
+def _view_jacobians(rng: np.random.Generator, n: int, cfg: RefineDataConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(turned (n,) bool, jacobians (n, 2, 2))``: which patches get a view change, and its matrix
+    (the identity for the others)."""
+    turned = rng.random(n) < cfg.view_change_prob
+    angle = np.deg2rad(rng.uniform(-cfg.rotation_deg, cfg.rotation_deg, n)) * turned
+    scale = 1.0 + (rng.uniform(*cfg.scale, n) - 1.0) * turned
     c, s = np.cos(angle) * scale, np.sin(angle) * scale
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    return turned, np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def _patches1(image: np.ndarray, points: np.ndarray, turned: np.ndarray, jac: np.ndarray) -> np.ndarray:
+    # the unturned majority takes the axis-aligned sampler, several times faster than the general one
+    out = extract_patches(image, points, PATCH)
+    if turned.any():
+        out[turned] = extract_patches(image, points[turned], PATCH, jac[turned])
+    return out
 
 
 def _errors(rng: np.random.Generator, n: int, cfg: RefineDataConfig) -> np.ndarray:
@@ -108,7 +118,7 @@ class RefinePatchSource:
             im0, im1, lit = self._region_pair(rng, augment)
             p = self._points(rng, lit, per_region)
             err = _errors(rng, per_region, self.cfg)
-            jac = _view_jacobians(rng, per_region, self.cfg)
-            patches.append(np.stack([extract_patches(im0, p, PATCH), extract_patches(im1, p + err, PATCH, jac)], 1))
+            turned, jac = _view_jacobians(rng, per_region, self.cfg)
+            patches.append(np.stack([extract_patches(im0, p, PATCH), _patches1(im1, p + err, turned, jac)], 1))
             targets.append(-err)
         return np.concatenate(patches).astype(np.float32), np.concatenate(targets).astype(np.float32)
