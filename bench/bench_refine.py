@@ -9,8 +9,8 @@
    neither a training nor an evaluation DEM) under pairs of suns 0-180 deg of azimuth apart
    (elevation 3 and 2 deg), image1 shifted by a known sub-pixel offset. Each match's error
    before and after the network's correction is tabulated by the network's Laplace scale (px),
-   so the acceptance limit (``max_scale_px`` of the manifest) can be read off: the largest scale
-   up to which the corrected matches are better than the uncorrected ones.
+   and RA-1 per azimuth difference is given for several acceptance limits (``max_scale_px`` of the
+   manifest): the limit to choose is the largest that leaves no azimuth difference worse off.
 
 Errors are distances (px) from the true position of image0's point in image1.
 """
@@ -28,6 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 #: scale bins (px) of the calibration table
 SCALE_EDGES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, np.inf)
+#: acceptance limits (px) compared; 0 = the stage off
+LIMITS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0)
 #: sun azimuth differences (deg) of the calibration pairs
 AZIMUTHS = (0, 30, 60, 90, 120, 150, 180)
 #: the known offset of image1 against image0 (px): sub-pixel in both axes
@@ -97,14 +99,13 @@ def calibration(model_path: str, dem_seed: int, width: int, height: int) -> None
             continue
         print(f"| {lo:g}-{hi:g} | {sel.sum()} | {100 * sel.sum() / near.sum():.1f} | {np.median(before[sel]):.3f} | "
               f"{np.median(after[sel]):.3f} | {100 * np.mean(before[sel] < 1):.1f} | {100 * np.mean(after[sel] < 1):.1f} |")
-    print("\nby azimuth difference, corrections taken at scale <= 0.5 px (all matches):")
-    print("| azimuth deg | matches | RA-1 before % | RA-1 after % | median before px | median after px |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for a in AZIMUTHS:
-        sel = az == a
-        taken = np.where(scale[sel] <= 0.5, after[sel], before[sel])
-        print(f"| {a} | {sel.sum()} | {100 * np.mean(before[sel] < 1):.1f} | {100 * np.mean(taken < 1):.1f} | "
-              f"{np.median(before[sel]):.3f} | {np.median(taken):.3f} |")
+    print("\nRA-1 % (all matches) by azimuth difference when corrections are taken up to each scale limit:")
+    print("| scale limit px | " + " | ".join(f"{a} deg" for a in AZIMUTHS) + " | median px, all |")
+    print("|---|" + "---:|" * (len(AZIMUTHS) + 1))
+    for limit in LIMITS:
+        taken = np.where(scale <= limit, after, before)
+        cells = [f"{100 * np.mean(taken[az == a] < 1):.1f}" for a in AZIMUTHS]
+        print(f"| {limit:g} | " + " | ".join(cells) + f" | {np.median(taken):.3f} |")
 
 
 def main(argv=None) -> int:

@@ -28,6 +28,11 @@ from nacmosaic.match.options import DEFAULT_REFINE_MAX_SCALE_PX as DEFAULT_MAX_S
 from nacmosaic.match.patches import extract_patches
 
 
+#: matches per graph run: the runtime keeps the memory of its largest run (about 0.14 MB a match,
+#: both patch orders) for the session's life: 7000 matches at once grew the process by 1.0 GB,
+#: runs of 1024 by 0.24 GB, runs of 512 by 0.11 GB
+MATCHES_PER_RUN = 512
+
 
 @dataclass(frozen=True)
 class RefineResult:
@@ -57,14 +62,16 @@ class PatchRefiner:
 
     def predict(self, image0: np.ndarray, image1: np.ndarray, points0: np.ndarray, points1: np.ndarray) -> np.ndarray:
         """(M, 3) raw network output for patches at ``points0`` / ``points1``: (dx, dy) px, log_b."""
-        if len(points0) == 0:
-            return np.zeros((0, 3), np.float32)
-        patches = np.stack([extract_patches(image0, points0, self.patch),
-                            extract_patches(image1, points1, self.patch)], 1)
-        out = self._session.run(None, {self._input: patches})[0]
-        if out.shape != (len(points0), 3):
-            raise ModelError(f"refinement graph returned shape {out.shape} for {len(points0)} matches")
-        return out
+        parts = []
+        for start in range(0, len(points0), MATCHES_PER_RUN):
+            stop = start + MATCHES_PER_RUN
+            patches = np.stack([extract_patches(image0, points0[start:stop], self.patch),
+                                extract_patches(image1, points1[start:stop], self.patch)], 1)
+            out = self._session.run(None, {self._input: patches})[0]
+            if out.shape != (len(patches), 3):
+                raise ModelError(f"refinement graph returned shape {out.shape} for {len(patches)} matches")
+            parts.append(out)
+        return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
 
     def refine(self, image0: np.ndarray, image1: np.ndarray, points0: np.ndarray, points1: np.ndarray) -> RefineResult:
         """Refine the image1 points of matches (``points0`` -> ``points1``, working-image px)."""
