@@ -194,10 +194,6 @@ def child(spec: dict) -> None:
         return matcher, mname, fallback
 
     build.choose_matcher = choose_timed
-    if spec["window_every"]:  # a bench-only experiment: refinement windows along strip pairs this often
-        import nacmosaic.strip_pairs
-
-        nacmosaic.strip_pairs.WINDOW_EVERY_PX = spec["window_every"]
     extra = {} if spec["knot_spacing"] is None else dict(knot_spacing_lines=spec["knot_spacing"])
     config = build.BuildConfig(matcher=spec["matcher"], anchor=spec["anchor"], overwrite=True, **extra,
                                registration=RegistrationConfig(along_track=spec["along_track"]))
@@ -223,12 +219,10 @@ def child(spec: dict) -> None:
                           peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)))  # Linux: kB
 
 
-def run_build(paths, out: Path, matcher, along_track: str, knot_spacing=None, window_every=None,
-              adjust_only=False) -> dict:
+def run_build(paths, out: Path, matcher, along_track: str, knot_spacing=None, adjust_only=False) -> dict:
     """One build in a child process (its own peak RSS in the result)."""
     spec = dict(paths=[str(p) for p in paths], out=str(out), matcher=matcher, anchor=paths[0].name,
-                along_track=along_track, knot_spacing=knot_spacing, window_every=window_every,
-                adjust_only=adjust_only)
+                along_track=along_track, knot_spacing=knot_spacing, adjust_only=adjust_only)
     proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True)
     if proc.returncode != 0:
         print(proc.stderr[-3000:], file=sys.stderr)
@@ -265,8 +259,6 @@ def main() -> None:
     ap.add_argument("--compare-off", action="store_true", help="also build with --along-track off")
     ap.add_argument("--only-off", action="store_true", help="build with --along-track off alone")
     ap.add_argument("--knot-spacing", type=float, default=None, help="build --knot-spacing (default: its own)")
-    ap.add_argument("--window-every", type=int, default=None,
-                    help="refinement window every N px along strip pairs (default: nacmosaic.strip_pairs')")
     ap.add_argument("--adjust-only", action="store_true",
                     help="stop each build after the adjustment and report its errors alone (matches from the "
                          "pair cache of an earlier run with the same --workdir and mode; no mosaic is written)")
@@ -286,9 +278,9 @@ def main() -> None:
           f"load average {' '.join(f'{v:.1f}' for v in __import__('os').getloadavg())}")
     modes = ["off"] if args.only_off else ["auto", "off"] if args.compare_off else ["auto"]
     for mode in modes:
-        tag = mode if mode == "off" else f"{mode}_k{args.knot_spacing or 'default'}_w{args.window_every or 'default'}"
+        tag = mode if mode == "off" else f"{mode}_k{args.knot_spacing or 'default'}"
         r = run_build(paths, args.workdir / f"mosaic_{tag}.tif", args.matcher, mode, args.knot_spacing,
-                      args.window_every, args.adjust_only)
+                      args.adjust_only)
         print_result(f"along-track {tag}", r, n, mpx)
 
 

@@ -1,18 +1,29 @@
 """Small pictures of each strip's estimated along-track displacement, beside the preview:
 ``<out>.alongtrack/<frame>.png`` (dx and dy in grid pixels against the frame line), drawn with
 OpenCV so a build needs no plotting library.
+
+The folder is an output of the build like the others: an existing one is replaced only with
+``--overwrite`` (:func:`check_plots_dir`), and replaced whole, so it never mixes pictures of two
+builds: the new pictures are written into a hidden sibling folder, which then takes the old
+one's place by two renames (POSIX has no atomic exchange of a non-empty folder).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import re
+import shutil
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from nacbase.atomic import atomic_output
+from nacbase.atomic import glob_escape
+from nacbase.errors import OutputError
 from nacmosaic.alongtrack import Displacement
 
 if TYPE_CHECKING:
@@ -36,23 +47,76 @@ def plots_dir(output: Path) -> Path:
     return output.with_name(output.stem + ".alongtrack")
 
 
+def check_plots_dir(output: Path, overwrite: bool) -> Path:
+    """Before any work: raise :class:`OutputError` when the plot folder of ``output`` exists and
+    ``overwrite`` is false, or exists and is not a folder. Returns the folder's path."""
+    folder = plots_dir(Path(output))
+    if folder.exists() or folder.is_symlink():
+        if not folder.is_dir() or folder.is_symlink():
+            raise OutputError(f"{folder}: exists and is not a folder (the along-track plots go there)")
+        if not overwrite:
+            raise OutputError(f"{folder}: already exists (pass --overwrite to replace it)")
+    return folder
+
+
 def write_displacement_plots(record: "BuildRecord", output: Path) -> list[Path]:
-    """One picture per frame of the build with a displacement; returns their paths."""
+    """One picture per frame of the build with a displacement, in a fresh plot folder that
+    replaces any earlier one whole (one left by an earlier build is removed when this build has
+    no strips: its pictures are not of this mosaic). Call it with the build's work folder locked
+    (:class:`nacmosaic.worklock.WorkLock`): it also removes what a killed run left. Returns the
+    pictures' paths."""
+    folder = plots_dir(output)
+    for stale in _temporaries(folder):
+        shutil.rmtree(stale, ignore_errors=True)
     disps = record.solution.displacements if record.solution is not None else []
     todo = [(k, d) for k, d in enumerate(disps) if d is not None and k < len(record.inputs)]
     if not todo:
+        if folder.is_dir():
+            shutil.rmtree(folder)
         return []
-    folder = plots_dir(output)
-    folder.mkdir(exist_ok=True)
-    paths = []
-    for k, d in todo:
-        path = folder / f"{record.frames[k].path.stem}.png"
-        picture = render_displacement(d, record.frames[k].name)
-        with atomic_output(path) as tmp:
-            ok, data = cv2.imencode(".png", picture)
-            tmp.write_bytes(data.tobytes())
-        paths.append(path)
-    return paths
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        names = []
+        for k, d in todo:
+            name = f"{record.frames[k].path.stem}.png"
+            ok, data = cv2.imencode(".png", render_displacement(d, record.frames[k].name))
+            (tmp / name).write_bytes(data.tobytes())
+            names.append(name)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it 0700; outputs get the usual permissions
+        _replace_folder(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return [folder / name for name in names]
+
+
+def _replace_folder(new: Path, folder: Path) -> None:
+    """Put the folder ``new`` in ``folder``'s place: the old one is renamed aside (into a hidden
+    sibling), ``new`` renamed in, and only then the old one deleted."""
+    if not folder.exists():
+        os.rename(new, folder)
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    os.rename(folder, aside / folder.name)
+    try:
+        os.rename(new, folder)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.rename(aside / folder.name, folder)  # put the old pictures back
+            aside.rmdir()
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _temporaries(folder: Path) -> list[Path]:
+    """Hidden sibling folders that :func:`write_displacement_plots` makes (``.NAME.XXXXXXXX``,
+    the random part as :func:`tempfile.mkdtemp` draws it), left behind by a killed run."""
+    if not folder.parent.is_dir():
+        return []
+    pattern = re.compile(re.escape(f".{folder.name}.") + r"[a-z0-9_]{8}$")
+    return [p for p in folder.parent.glob(glob_escape(f".{folder.name}.") + "*") if pattern.match(p.name) and p.is_dir()]
 
 
 def render_displacement(d: Displacement, title: str) -> np.ndarray:

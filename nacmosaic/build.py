@@ -23,7 +23,7 @@ from nacbase.atomic import check_output_path
 from nacbase.errors import ModelError, ParameterError, RegistrationError, first_line
 from nacbase.progress import track
 from nacmosaic.alongtrack import DEFAULT_KNOT_SPACING_LINES, check_spacing
-from nacmosaic.alongtrack_plot import write_displacement_plots
+from nacmosaic.alongtrack_plot import check_plots_dir, write_displacement_plots
 from nacmosaic.compose import ComposeConfig, write_mosaic
 from nacmosaic.dem_tie import check_build_dem, gain_anchors, solve_with_ties, tie_frames
 from nacmosaic.engine import check_engine_options, open_engine
@@ -243,6 +243,7 @@ def validate(inputs: Sequence[Path], output: Path, config: BuildConfig) -> None:
     check_output_path(output, all_inputs, config.overwrite)
     for side in (report_path(output), preview_path(output), *qgis_output_paths(output)):
         check_output_path(side, all_inputs, config.overwrite)  # side outputs obey --overwrite too
+    check_plots_dir(output, config.overwrite)  # <out>.alongtrack/ as well
 
 
 def choose_matcher(name: str | None):

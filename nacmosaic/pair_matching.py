@@ -16,7 +16,7 @@ import numpy as np
 from nacmosaic.frames import Frame
 from nacmosaic.grid import MosaicGrid
 from nacmosaic.match.base import Matches
-from nacmosaic.strip_pairs import estimate_pieces, is_strip_pair, refine_window_count
+from nacmosaic.strip_pairs import estimate_pieces, is_strip_pair, long_axis, window_centres
 from nacmosaic.transforms import apply, estimate, spread_points
 from nacmosaic.warp import Warped, warp_box, warp_to_grid, work_to_grid
 
@@ -39,7 +39,8 @@ MIN_LIT_PIXELS = 100
 PIECE_LENGTH = 1.25
 #: refinement windows clipped narrower than this (pixels) are skipped
 MIN_REFINE_SIDE = 32
-#: ...as are windows where both frames cover less than this share
+#: ...as are windows where both frames cover less than this share (of a strip pair's window: of
+#: its lines, see :func:`_covered`)
 MIN_REFINE_COVERAGE = 0.2
 #: ...or where the matcher finds fewer matches than a homography needs
 MIN_REFINE_MATCHES = 4
@@ -159,17 +160,18 @@ def match_in_pieces(matcher, a: Warped, b: Warped, size: int) -> Matches:
 
 
 def refine(job: PairJob, hc: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Match full-resolution windows around ``anchors`` (spread inliers of the fit ``hc``), frame
-    j warped by ``hc`` so the matcher sees nearly aligned images; returns correspondences
-    (N, 2) in grid pixels, frame i's and frame j's."""
+    """Match full-resolution windows, frame j warped by ``hc`` so the matcher sees nearly aligned
+    images; returns correspondences (N, 2) in grid pixels, frame i's and frame j's. A strip pair's
+    windows tile its whole overlap along the strip, ends included, placed across it by the
+    ``anchors`` (inliers of ``hc``; :func:`nacmosaic.strip_pairs.window_centres`); any other
+    pair's sit on up to ``config.refine_windows`` spread anchors."""
     col0, row0, col1, row1 = job.box
     size = job.config.refine_size
-    # No more windows than it takes to tile the overlap once.
-    if job.strip:  # windows along the whole overlap, however narrow (nacmosaic.strip_pairs)
-        n_windows = refine_window_count(job.box, job.config.refine_windows, size)
-    else:
+    if job.strip:
+        centres = window_centres(job.box, anchors, size)
+    else:  # no more windows than it takes to tile the overlap once
         n_windows = min(job.config.refine_windows, max(1, int(math.ceil((col1 - col0) * (row1 - row0) / size ** 2))))
-    centres = anchors[spread_points(anchors, n_windows)] if len(anchors) else np.zeros((0, 2))
+        centres = anchors[spread_points(anchors, n_windows)] if len(anchors) else np.zeros((0, 2))
     out_i, out_j = [], []
     for cx, cy in centres:
         found = _refine_window(job, hc, cx, cy)
@@ -179,6 +181,19 @@ def refine(job: PairJob, hc: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarra
     if not out_i:
         return np.zeros((0, 2)), np.zeros((0, 2))
     return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def _covered(job: PairJob, common: np.ndarray) -> bool:
+    """Whether a refinement window whose pixels valid in both frames are ``common`` (rows, cols)
+    is worth matching: :data:`MIN_REFINE_COVERAGE` of it in common, or for a strip pair that
+    share of its lines along the overlap's long axis (an LE/RE overlap is a band a few dozen
+    pixels wide: a square window holds it on every line, yet under a fifth of its pixels) and at
+    least as many common pixels as the smallest window has."""
+    if not job.strip:
+        return common.mean() >= MIN_REFINE_COVERAGE
+    along_rows = long_axis(job.box) == 1
+    lines = common.any(axis=1 if along_rows else 0)
+    return lines.mean() >= MIN_REFINE_COVERAGE and common.sum() >= MIN_REFINE_SIDE ** 2
 
 
 def _refine_window(job: PairJob, hc: np.ndarray, cx: float, cy: float):
@@ -192,7 +207,7 @@ def _refine_window(job: PairJob, hc: np.ndarray, cx: float, cy: float):
         return None
     a = warp_to_grid(job.frame_i, job.grid, x0, y0, w, h)
     b = warp_to_grid(job.frame_j, job.grid, x0, y0, w, h, pull=hc)
-    if (a.valid & b.valid).mean() < MIN_REFINE_COVERAGE:
+    if not _covered(job, a.valid & b.valid):
         return None
     m = job.matcher.match(a.values, b.values, a.valid, b.valid)
     if len(m) < MIN_REFINE_MATCHES:

@@ -23,6 +23,7 @@ from nacmosaic.register import PairRegistration
 from nacmosaic.transforms import apply
 
 if TYPE_CHECKING:
+    from nacmosaic.alongtrack import Displacement
     from nacmosaic.build import BuildConfig
     from nacmosaic.compose import WrittenMosaic
     from nacmosaic.solve import Solution
@@ -159,7 +160,8 @@ def _frame_row(record: BuildRecord, k: int) -> dict:
     if h is None:
         row.update(status="excluded", reason="overlaps no other frame")
         return row
-    aff, dev = final_geotransform(f, grid, h)
+    disp = solution.displacements[k] if k < len(solution.displacements) else None
+    aff, dev = final_geotransform(f, grid, h, disp)
     shift_m = _centre_shift_m(f, grid, h)
     total_m = float(np.hypot(*shift_m))
     gi = {m: gi for gi, g in enumerate(solution.groups) for m in g}.get(k)
@@ -174,7 +176,6 @@ def _frame_row(record: BuildRecord, k: int) -> dict:
         from nacmosaic.index_reseat import moved_from_prior_m
 
         row["prior"]["moved_m"] = moved_from_prior_m(f, grid, h)
-    disp = solution.displacements[k] if k < len(solution.displacements) else None
     if disp is not None:  # a strip: its displacement along track, grid pixels, added to the correction
         row.update(along_track=disp.curve())
     return row
@@ -210,9 +211,17 @@ def _centre_shift_m(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -> n
     return np.array(grid.pixel_to_map(g1[0], g1[1])) - m0
 
 
-def final_geotransform(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -> tuple[Affine, float]:
-    """The frame's corrected georeferencing as the Affine best fitting it over the frame, and the
-    largest deviation (grid pixels) of that fit from the exact (possibly projective) mapping."""
+def final_geotransform(frame: Frame, grid: MosaicGrid, correction: np.ndarray,
+                       displacement: "Displacement | None" = None) -> tuple[Affine, float]:
+    """The frame's corrected georeferencing as the Affine best fitting its plane ``correction``
+    over the frame, and the largest per-axis distance (grid pixels) between that Affine and where
+    the build places the frame: the exact (possibly projective) plane mapping, plus for a strip
+    its along-track ``displacement`` (:class:`nacmosaic.alongtrack.Displacement`), checked on
+    every line. So a strip's Affine holds only to within that distance (for a drifting strip,
+    about its displacement's extremes): its exact placement needs the ``along_track`` curve. The displacement
+    stays out of the fit: over the frame's lines it has zero mean and (unless the model is
+    ``translation``) zero linear trend by construction, so it would leave the least-squares
+    Affine over the whole frame as it is."""
     n = AFFINE_FIT_POINTS
     xs, ys = np.meshgrid(np.linspace(-0.5, frame.width - 0.5, n), np.linspace(-0.5, frame.height - 0.5, n))
     corners = np.stack([xs.ravel(), ys.ravel()], 1)  # pixel-edge positions in pixel-centre coordinates
@@ -222,4 +231,12 @@ def final_geotransform(frame: Frame, grid: MosaicGrid, correction: np.ndarray) -
     sol, *_ = np.linalg.lstsq(a, np.stack([mx, my], 1), rcond=None)
     aff = Affine(sol[0, 0], sol[1, 0], sol[2, 0], sol[0, 1], sol[1, 1], sol[2, 1])
     fit = np.stack([mx, my], 1) - a @ sol
+    if displacement is None:
+        return aff, float(np.abs(fit).max() / grid.res)
+    lines = np.concatenate([[-0.5], np.arange(frame.height, dtype=np.float64), [frame.height - 0.5]])
+    xs, ys = np.meshgrid(np.linspace(-0.5, frame.width - 0.5, n), lines)
+    pts = np.stack([xs.ravel(), ys.ravel()], 1)
+    g = apply(correction, frame_to_grid(frame, grid, pts)) + displacement.at(pts[:, 1])
+    mx, my = grid.pixel_to_map(g[:, 0], g[:, 1])
+    fit = np.stack([mx, my], 1) - np.hstack([pts + 0.5, np.ones((len(pts), 1))]) @ sol
     return aff, float(np.abs(fit).max() / grid.res)

@@ -2,8 +2,9 @@
 :mod:`nacmosaic.alongtrack`): along such a pair the relative pointing drift bends the mapping
 from one frame to the other, so no single plane transform holds over the whole overlap. Inliers
 are chosen by local fits in pieces along the overlap's long axis instead, the pair is judged by
-the residual of those local fits, and refinement windows are spread along the whole overlap, so
-the global adjustment sees matches everywhere the spline needs them.
+the residual of those local fits, and refinement windows tile the whole overlap along its long
+axis, ends included (:func:`window_centres`), so every span of the spline, whatever its knot
+spacing, gets matches wherever the overlap holds lit ground.
 
 Points are (x, y) grid pixel-centre coordinates (docs/conventions.md).
 """
@@ -19,14 +20,15 @@ from nacmosaic.transforms import MIN_POINTS, ROBUST_EXTRA_POINTS, ROBUST_MIN_POI
 
 #: length (grid pixels along the overlap) of a piece fitted by one local transform: the relative
 #: drift of two strips (tens of pixels over tens of thousands of lines) bends by well under a
-#: pixel over it; shorter pieces would leave too few matches for a robust fit
+#: pixel over it. Jitter bends more (1 px at 300-3000-line periods: the true offset of a pair
+#: strays up to 1.7 px from a line over 512 px, so some true matches fall outside a 1 px
+#: threshold), yet shorter pieces did not pay: 256 gained 0.02-0.04 px RMS on the reduced
+#: bench, and at 128 a sparse coarse match on a 64 px LE/RE band gave local affines that fitted
+#: outliers (the pair rejected at 7 px)
 PIECE_PX = 512
-#: one refinement window per this many grid pixels along a strip pair's overlap: windows of the
-#: default 384 px then cover half its length, and every span of the default 512-line spline
-#: holds matches
-WINDOW_EVERY_PX = 768
 #: correspondences kept per refinement window of a strip pair (the pair's point budget grows
-#: with its length, instead of the fixed ``max_points``)
+#: with its length, instead of the fixed ``max_points``): about one per 8 lines at the default
+#: 384 px windows
 POINTS_PER_WINDOW = 48
 #: a piece holds at least this many times the points that determine its transform, so its fit
 #: (and the residual it leaves) is not driven by a handful of matches
@@ -40,19 +42,63 @@ def is_strip_pair(frame_i, frame_j, mode: str) -> bool:
     return is_strip(frame_i.width, frame_i.height, mode) or is_strip(frame_j.width, frame_j.height, mode)
 
 
-def refine_window_count(box: tuple[int, int, int, int], base: int, size: int) -> int:
-    """Refinement windows of side ``size`` for a strip pair's overlap box (col0, row0, col1,
-    row1): one per :data:`WINDOW_EVERY_PX` along its longer side, at least ``base``, and no more
-    than it takes to tile that side once."""
+def long_axis(box: tuple[int, int, int, int]) -> int:
+    """0 when the box (col0, row0, col1, row1) is wider than tall (its long axis is x), else 1."""
     col0, row0, col1, row1 = box
-    length = max(col1 - col0, row1 - row0)
-    return max(1, min(max(base, int(math.ceil(length / WINDOW_EVERY_PX))), int(math.ceil(length / size))))
+    return int(row1 - row0 >= col1 - col0)
+
+
+def refine_window_count(box: tuple[int, int, int, int], size: int) -> int:
+    """Refinement windows of side ``size`` tiling a strip pair's overlap box (col0, row0, col1,
+    row1) along its longer side: the fewest abutting windows that cover it."""
+    col0, row0, col1, row1 = box
+    return max(1, int(math.ceil(max(col1 - col0, row1 - row0) / size)))
+
+
+def window_centres(box: tuple[int, int, int, int], anchors: np.ndarray, size: int) -> np.ndarray:
+    """Centres (N, 2; x, y grid pixels) of refinement windows of side ``size`` tiling a strip
+    pair's overlap ``box`` along its long axis: :func:`refine_window_count` windows, evenly
+    spaced from one end of the box to the other, so their union covers every line of it (the
+    first starts at the box's start, the last ends at its end; neighbours abut or overlap).
+
+    Across the axis each window follows the overlap as the ``anchors`` (the fit's inliers, (M, 2)
+    grid pixels) trace it: at the median of the anchors in its slab of the long axis, or where
+    the slab's anchors spread wider than a window, alternately at their lower and upper quartile
+    (the pair's fit then sees both sides); a slab without anchors (a stretch the coarse match
+    missed, often a strip's end) takes the across position of a straight line fitted to all
+    anchors; with none at all, the box's middle. Windows outside the frames' common ground are
+    dropped later, by their coverage."""
+    axis = long_axis(box)
+    lo, hi = box[axis], box[axis + 2]
+    other_lo, other_hi = box[1 - axis], box[3 - axis]
+    n = refine_window_count(box, size)
+    if n == 1 or hi - lo <= size:
+        along = np.array([(lo + hi) / 2.0])
+    else:
+        along = np.linspace(lo + size / 2.0, hi - size / 2.0, n)
+    anchors = np.asarray(anchors, np.float64).reshape(-1, 2)
+    a_along, a_across = anchors[:, axis], anchors[:, 1 - axis]
+    if len(anchors) >= 2 and np.ptp(a_along) > 0:
+        line = np.polyfit(a_along, a_across, 1)
+    else:
+        line = np.array([0.0, a_across.mean() if len(anchors) else (other_lo + other_hi) / 2.0])
+    across = np.polyval(line, along)
+    for k, c in enumerate(along):
+        inside = a_across[np.abs(a_along - c) <= size / 2.0]
+        if len(inside) == 0:
+            continue
+        wide = np.ptp(inside) > size
+        across[k] = np.quantile(inside, (0.25, 0.75)[k % 2]) if wide else np.median(inside)
+    across = np.clip(across, other_lo, other_hi)
+    out = np.empty((len(along), 2))
+    out[:, axis], out[:, 1 - axis] = along, across
+    return out
 
 
 def point_budget(box: tuple[int, int, int, int], max_points: int, size: int) -> int:
     """Correspondences a strip pair keeps for the adjustment: ``max_points``, or
     :data:`POINTS_PER_WINDOW` per refinement window along its overlap when that is more."""
-    return max(max_points, POINTS_PER_WINDOW * refine_window_count(box, 0, size))
+    return max(max_points, POINTS_PER_WINDOW * refine_window_count(box, size))
 
 
 def _pieces(p0: np.ndarray, model: str, piece: float) -> list[np.ndarray]:

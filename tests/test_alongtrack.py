@@ -274,3 +274,128 @@ def test_build_follows_the_drift_of_simulated_strips(tmp_path):
         # this drift bends 3.5 times faster than a real strip's, so levelling off costs there);
         # what is left sits mostly in those ends and in s2's cross-sun pair
         assert max_off > 2.0 and rms_on < 0.75 and rms_on < 0.6 * rms_off and max_on < 0.6 * max_off, errors
+
+
+def test_strip_refinement_windows_tile_the_whole_overlap_ends_included():
+    from nacmosaic.strip_pairs import refine_window_count, window_centres
+
+    size, rng = 384, np.random.default_rng(5)
+    # A north-up LE/RE band 64 px wide, x drifting by 0.01 px per line, whose coarse inliers
+    # cover only its middle half (the ends in shadow at the working resolution, say).
+    box = (600, 0, 860, LINES + 400)
+    y = rng.uniform(1100, 3300, 300)
+    anchors = np.column_stack([700 + 0.01 * y + rng.uniform(0, 64, len(y)), y])
+    c = window_centres(box, anchors, size)
+    assert len(c) == refine_window_count(box, size) == int(np.ceil((LINES + 400) / size))
+    starts, ends = c[:, 1] - size / 2, c[:, 1] + size / 2
+    # no gap anywhere: every line of the box, ends included, lies in a window (so every knot span
+    # of any spacing gets matches wherever the band is lit), with no more overlap than it takes
+    assert starts[0] == box[1] and ends[-1] == box[3] and np.all(starts[1:] <= ends[:-1])
+    assert np.all(ends[:-1] - starts[1:] < size / (len(c) - 1))
+    # across the band, windows follow it where the anchors are and its fitted line beyond them
+    assert np.all(np.abs(c[:, 0] - (732 + 0.01 * c[:, 1])) < 12), c
+    # a long overlap along x (a strip pair crossing the grid's rows) is tiled along x
+    x = rng.uniform(0, 3000, 200)
+    c2 = window_centres((0, 100, 3000, 700), np.column_stack([x, 200 + 0.1 * x]), size)
+    assert np.allclose(c2[[0, -1], 0], [size / 2, 3000 - size / 2]) and np.all(np.abs(c2[:, 1] - 200 - 0.1 * c2[:, 0]) < 25)
+
+
+@pytest.mark.slow  # about 40 s: two rendered 400 x 4000 strips, one build with the learned matcher
+def test_refinement_along_a_narrow_le_re_overlap_holds_the_strip_ends(tmp_path):
+    """An LE/RE pair (64 px overlap) whose RE strip drifts 6 px and jitters 1 px RMS at periods
+    of 1000-3000 lines, the LE error-free (the anchor): the build places the RE strip within
+    0.5 px RMS over its whole length and in its first and last tenth of lines separately.
+    Measured before the refinement windows tiled strip overlaps (they sat on spread coarse
+    inliers and a square window on the band was skipped as under a fifth covered, so the pair
+    kept only its coarse matches): 0.63 px RMS, first / middle / last tenth 0.33 / 0.64 / 0.78,
+    1.17 px max; after: 0.23, 0.27 / 0.23 / 0.20, 0.49 px max."""
+    from nacmosaic.build import BuildConfig, build_mosaic
+    from synth.strip import StripConfig, write_strip
+
+    width, overlap = 400, 64
+    paths = []
+    for k in range(2):
+        err = PointingErrorConfig(drift_px=0.0 if k == 0 else 6.0, jitter_px=0.0 if k == 0 else 1.0,
+                                  jitter_period_lines=(1000.0, 3000.0), seed=k + 1)
+        cfg = StripConfig(width=width, lines=LINES, offset_x_m=k * (width - overlap) * 0.5, sun_azimuth_deg=0.0,
+                          sun_elevation_deg=15.0, error=err, dem_seed=7, shadow_reach_px=64)
+        paths.append(tmp_path / f"{'LR'[k]}E.tif")
+        write_strip(paths[-1], cfg)
+    report = build_mosaic(paths, tmp_path / "m.tif", BuildConfig(anchor="LE.tif"))
+    assert "along_track" in report["frames"][1] and report["pairs"][0]["accepted"]
+    per_line = _line_errors(report["frames"][1], report)
+    tenth = len(per_line) // 10
+    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    found = (rms(per_line), rms(per_line[:tenth]), rms(per_line[-tenth:]))
+    assert max(found) < 0.5, found
+
+
+def _line_errors(row: dict, report: dict) -> np.ndarray:
+    """RMS over 10 / 50 / 90 % across of a built strip's distance (grid px) from its truth, every
+    4th line (as bench/bench_strips.py measures it)."""
+    from rasterio.crs import CRS
+
+    from nacmosaic.grid import frame_to_grid
+    from synth.strip_truth import load_truth
+
+    g = report["grid"]
+    off = g["offset_in_working_grid"]
+    grid = MosaicGrid(CRS.from_wkt(report["crs"]), Affine(*g["transform"]) @ Affine.translation(-off[0], -off[1]), 1, 1)
+    frame, truth = open_frame(row["file"]), load_truth(row["file"])
+    a = row["along_track"]
+    ys = np.arange(0, frame.height, 4.0)
+    d = Displacement(a["frame_lines"], a["knot_spacing_lines"], np.array(a["coefficients_px"])).at(ys)
+    errs = []
+    for share in (0.1, 0.5, 0.9):
+        pts = np.column_stack([np.full_like(ys, share * (frame.width - 1)), ys])
+        est = apply(np.array(row["correction_grid_px"]), frame_to_grid(frame, grid, pts)) + d
+        gx, gy = grid.map_to_pixel(*truth.true_map(pts).T)
+        errs.append(np.linalg.norm(est - np.column_stack([gx, gy]), axis=1))
+    return np.sqrt(np.mean(np.square(errs), axis=0))
+
+
+def test_plot_folder_obeys_overwrite_and_is_replaced_whole(tmp_path):
+    from nacbase.errors import OutputError
+    from nacmosaic.alongtrack_plot import check_plots_dir, plots_dir, write_displacement_plots
+    from nacmosaic.build import BuildConfig, build_mosaic
+    from nacmosaic.report import BuildRecord
+    from nacmosaic.solve import Solution
+
+    frame, _ = _frame(tmp_path)
+    out = tmp_path / "m.tif"
+    folder = plots_dir(out)
+    folder.mkdir()
+    (folder / "old_frame.png").write_bytes(b"an earlier build's picture")
+    with pytest.raises(OutputError, match="--overwrite"):
+        build_mosaic([frame.path], out, BuildConfig())  # refused before any work
+    assert check_plots_dir(out, overwrite=True) == folder
+    stale = tmp_path / ".m.alongtrack.k3x9_q2z"  # what a killed run left
+    stale.mkdir()
+    coef = np.zeros((n_coefficients(240, 32.0), 2))
+    coef[:, 0] = np.linspace(-1, 1, len(coef))
+    record = BuildRecord([frame.path], out, BuildConfig(overwrite=True), "sift", frames=[frame])
+    record.solution = Solution([np.eye(3)], [[0]], [0], 0, {}, "", [Displacement(240, 32.0, coef)])
+    paths = write_displacement_plots(record, out)
+    assert paths == [folder / "strip.png"] and sorted(p.name for p in folder.iterdir()) == ["strip.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.alongtrack", "strip.tif"]  # nothing hidden left
+    record.solution.displacements = [None]  # a build without strips: the old pictures are not of it
+    assert write_displacement_plots(record, out) == [] and not folder.exists()
+    folder.with_suffix(".alongtrack").write_text("not a folder")
+    with pytest.raises(OutputError, match="not a folder"):
+        check_plots_dir(out, overwrite=True)
+
+
+def test_affine_fit_error_counts_a_strips_displacement(tmp_path):
+    from nacmosaic.report import final_geotransform
+
+    frame, _ = _frame(tmp_path)
+    grid = MosaicGrid(None, FRAME_TRANSFORM, 64, 240)
+    h = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+    aff, dev = final_geotransform(frame, grid, h)
+    assert dev < 1e-9 and np.allclose((aff.c, aff.f), (FRAME_TRANSFORM.c + 2.0, FRAME_TRANSFORM.f + 1.0))
+    coef = np.zeros((n_coefficients(240, 32.0), 2))
+    coef[:, 0] = 1.5 * np.sin(np.arange(len(coef)) / 2.0)
+    disp = Displacement(240, 32.0, coef)
+    aff_d, dev_d = final_geotransform(frame, grid, h, disp)
+    per_line = np.abs(disp.at(np.arange(240.0))[:, 0])
+    assert aff_d == aff and abs(dev_d - per_line.max()) < 0.05, (dev_d, per_line.max())  # was 0 before
