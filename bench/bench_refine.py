@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 #: scale bins (px) of the calibration table
 SCALE_EDGES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, np.inf)
 #: acceptance limits (px) compared; 0 = the stage off
-LIMITS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0)
+LIMITS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, np.inf)
 #: sun azimuth differences (deg) of the calibration pairs
 AZIMUTHS = (0, 30, 60, 90, 120, 150, 180)
 #: the known offset of image1 against image0 (px): sub-pixel in both axes

@@ -12,6 +12,8 @@ spec hands back the matcher the build already made, so a serial build loads it o
 
 from __future__ import annotations
 
+import json
+
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,11 +32,11 @@ _LOCK = threading.Lock()
 @dataclass(frozen=True)
 class MatcherSpec:
     """``name``: what :func:`nacmosaic.match.base.get_matcher` takes (``sift``, ``loftr``,
-    ``onnx:/ABSOLUTE/PATH``); ``model_sha256``: the sha256 of the coarse and fine graphs of the
-    model the client loaded, None for a matcher without a model file."""
+    ``onnx:/ABSOLUTE/PATH``); ``model_sha256``: the sha256 of the graphs of the model the client
+    loaded (:func:`model_digest`), None for a matcher without a model file."""
 
     name: str
-    model_sha256: tuple[str | None, str | None] | None = None
+    model_sha256: tuple[str | None, ...] | None = None
 
     @classmethod
     def of(cls, name: str, matcher) -> "MatcherSpec":
@@ -64,13 +66,18 @@ class MatcherSpec:
         return found
 
 
-def model_digest(matcher) -> tuple[str | None, str | None] | None:
+def model_digest(matcher) -> tuple[str | None, ...] | None:
     """The sha256 of ``matcher``'s coarse and fine graphs as its manifest records them (the
-    graphs are verified against them when loaded), or None for a matcher without a model."""
+    graphs are verified against them when loaded), then, for a model with a refinement stage,
+    that graph's sha256 and its acceptance settings (they change the matches too); None for a
+    matcher without a model."""
     manifest = getattr(matcher, "manifest", None)
     if manifest is None:
         return None
-    return manifest.coarse_sha256, manifest.fine_sha256
+    if manifest.refine is None:
+        return manifest.coarse_sha256, manifest.fine_sha256
+    settings = {k: manifest.refine_settings.get(k) for k in ("patch", "max_scale_px", "max_correction_px", "iterations")}
+    return manifest.coarse_sha256, manifest.fine_sha256, manifest.refine_sha256, json.dumps(settings, sort_keys=True)
 
 
 def _short(digest) -> str:

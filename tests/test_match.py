@@ -390,9 +390,11 @@ def test_manifest_writer_reproduces_the_bundled_manifest(tmp_path):
     (the one reader and the one writer agree on the schema), with the graphs' sha256 unchanged."""
     from nacmosaic.match.manifest import bundled_manifest_path
 
+    from nacmosaic.match.manifest import add_refine_graph
+
     bundled = read_model_manifest(find_model_manifest(None))
     assert bundled_manifest_path() == bundled.path
-    for graph in (bundled.coarse, bundled.fine):
+    for graph in (bundled.coarse, bundled.fine, bundled.refine):
         (tmp_path / graph.name).symlink_to(graph)
     meta = {k: v for k, v in bundled.meta.items()
             if k not in ("format", "version", "name", "coarse_output", "coarse_temperature", "coarse_stride",
@@ -402,6 +404,7 @@ def test_manifest_writer_reproduces_the_bundled_manifest(tmp_path):
         config=bundled.config, coarse_temperature=bundled.meta["coarse_temperature"],
         coarse_stride=bundled.coarse_stride, fine_stride=bundled.fine_stride, fine_window=bundled.fine_window,
         coarse_offset=bundled.coarse_offset, threshold=bundled.threshold, border_rm=bundled.border_rm, meta=meta)
-    moved = {"path": again.path, "coarse": again.coarse, "fine": again.fine}
+    again = add_refine_graph(again.path, tmp_path / bundled.refine.name, bundled.refine_settings)
+    moved = {"path": again.path, "coarse": again.coarse, "fine": again.fine, "refine": again.refine}
     assert replace(bundled, **moved) == again
     again.verify()

@@ -53,8 +53,8 @@ def test_replaced_model_file_registers_the_pairs_again(tmp_path):
     frames = [str(tmp_path / "frames" / n) for n in ("nac_A.tif", "nac_B.tif")]
     model = tmp_path / "model"
     model.mkdir()
-    for name in ("loftr.json", "loftr.coarse.onnx", "loftr.fine.onnx"):
-        shutil.copy(MODELS_DIR / name, model / name)
+    for path in MODELS_DIR.glob("loftr.*"):  # the manifest and every graph it names
+        shutil.copy(path, model / path.name)
     out = tmp_path / "m.tif"
     args = ["build", *frames, "-o", str(out), "--matcher", f"onnx:{model / 'loftr.json'}", "--overwrite"]
 

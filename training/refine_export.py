@@ -9,7 +9,6 @@ acceptance settings); the coarse and fine graphs are untouched.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ from torch import nn
 
 from nacbase.atomic import atomic_output
 from nacbase.errors import ModelError
-from nacmosaic.match.manifest import read_model_manifest, sha256_file
+from nacmosaic.match.manifest import add_refine_graph, read_model_manifest
 from nacmosaic.match.refine import DEFAULT_ITERATIONS, DEFAULT_MAX_CORRECTION_PX, DEFAULT_MAX_SCALE_PX
 from training.refine_model import RefineNet, normalise_patches
 from training.refine_train import load_refine_checkpoint
@@ -68,13 +67,9 @@ def attach_refine(checkpoint: str | Path, manifest: str | Path, max_scale_px: fl
     model, ckpt = load_refine_checkpoint(checkpoint)
     graph = manifest.with_name(f"{manifest.stem}.refine.onnx")
     diff = export_refine_graph(model, graph)
-    data = json.loads(manifest.read_text())
-    data["refine"] = {"file": graph.name, "sha256": sha256_file(graph), "inputs": ["patches"], "outputs": ["refine"],
-                      "patch": model.patch, "max_scale_px": float(max_scale_px),
-                      "max_correction_px": float(max_correction_px), "iterations": int(iterations),
-                      "parity_max_abs_diff": diff,
-                      "source": {"checkpoint": Path(checkpoint).name, "step": int(ckpt.get("step", 0))}}
-    with atomic_output(manifest) as tmp:
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-    read_model_manifest(manifest).verify()
+    settings = {"inputs": ["patches"], "outputs": ["refine"], "patch": model.patch,
+                "max_scale_px": float(max_scale_px), "max_correction_px": float(max_correction_px),
+                "iterations": int(iterations), "parity_max_abs_diff": diff,
+                "source": {"checkpoint": Path(checkpoint).name, "step": int(ckpt.get("step", 0))}}
+    add_refine_graph(manifest, graph, settings).verify()
     return graph

@@ -1,5 +1,6 @@
 """The model manifest: the JSON sidecar that describes an exported LoFTR model, its one reader and
-writer, checksum verification and the lookup of the bundled model.
+writer (with :func:`add_refine_graph` for the optional refinement graph), checksum verification
+and the lookup of the bundled model.
 
 An exported model is two ONNX graphs (coarse and fine) plus the manifest. The manifest records the
 graph files (relative to the manifest) with their sha256, the model config, the strides and the
@@ -176,6 +177,20 @@ def write_model_manifest(path: str | os.PathLike, coarse: str | os.PathLike, fin
         "coarse_offset": float(coarse_offset), "threshold": float(threshold), "border_rm": int(border_rm),
         **(meta or {}),
     }
+    with atomic_output(p) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+    return read_model_manifest(p)
+
+
+def add_refine_graph(path: str | os.PathLike, graph: str | os.PathLike, settings: dict) -> ModelManifest:
+    """Record the refinement graph ``graph`` (in the manifest's folder) in the manifest at ``path``
+    with its sha256 and ``settings`` (``patch``, acceptance, provenance; see
+    :mod:`nacmosaic.match.refine`), replacing any earlier entry; rewritten atomically and
+    returned as read back. The coarse and fine entries are left as they are."""
+    p = Path(path)
+    read_model_manifest(p)  # a readable manifest, or ModelError
+    data = json.loads(p.read_text())
+    data["refine"] = {"file": Path(graph).name, "sha256": sha256_file(graph), **settings}
     with atomic_output(p) as tmp:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
     return read_model_manifest(p)

@@ -22,14 +22,18 @@ DENSE_MAX_FINE_STD = 0.7
 #: the coarse-grid shifts of the dense variant (eval's ``+dense``, build's retry): a 4 px grid
 DENSE_GRID_SHIFTS = 4
 #: the refinement stage's acceptance (:mod:`nacmosaic.match.refine`): the largest Laplace scale
-#: (px) the network may give a correction that is taken; chosen on the validation patches of an
-#: unseen DEM (see the model card)
+#: (px) the network may give a correction that is taken. Registration decides it, since a bias
+#: does not average out over a pair's matches: on the bundled samples 0.5 placed every frame
+#: closer to the truth than the stage off (0.05-0.22 px against 0.15-0.30), while 1.5, which
+#: RA-1 alone would choose (``bench/bench_refine.py``), put two frames 0.46-0.53 px off
 DEFAULT_REFINE_MAX_SCALE_PX = 0.5
 #: a refinement correction longer than this (px) means the two patches show different ground: the
 #: fine stage's error is far smaller than a patch
 DEFAULT_REFINE_MAX_CORRECTION_PX = 4.0
-#: refinement passes over the matches (a second starts from the corrected point)
-DEFAULT_REFINE_ITERATIONS = 1
+#: refinement passes over the matches: a second pass, from the corrected point, took the identical
+#: pair's median error from 0.039 to 0.008 px and RA-1 at 180 deg from 68 to 75 % for 0.04 s
+#: per 1000 matches
+DEFAULT_REFINE_ITERATIONS = 2
 #: the grid-shift counts the pipeline implements: the unshifted grid, plus the diagonal half-cell
 #: shift, plus the right and down ones
 GRID_SHIFT_CHOICES = (1, 2, 4)
