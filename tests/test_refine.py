@@ -149,6 +149,10 @@ def test_exported_stage_moves_the_matches_it_is_sure_of(tmp_path):
     assert np.abs(expected).max() > 0.05  # the test means something only if the matches move
     assert np.allclose(moved.points1 - plain.points1, expected, atol=1e-4)
 
+    # on four grid shifts too (each shift's matches refined on its own shifted images)
+    dense = LoftrOnnxMatcher(tmp_path / "loftr.json", LoftrOptions(grid_shifts=4)).match(image, other)
+    assert dense.info["refined"] == len(dense) > len(moved)
+
     data = json.loads((tmp_path / "loftr.json").read_text())
     data["refine"]["sha256"] = "0" * 64
     (tmp_path / "loftr.json").write_text(json.dumps(data))

@@ -156,7 +156,8 @@ def train_refine(cfg: RefineTrainConfig, resume: bool = False) -> dict:
         rng.bit_generator.state = ckpt["extra"]["rng"]
         log.info("resumed %s at step %d", last, step)
     model.train()
-    (out / "config.json").write_text(_config_json(cfg))
+    with atomic_output(out / "config.json") as tmp:
+        tmp.write_text(_config_json(cfg))
     t_start, deadline = time.monotonic(), None
     if cfg.time_budget_min:
         deadline = t_start + 60.0 * cfg.time_budget_min

@@ -192,8 +192,9 @@ class LoftrPipeline(MatcherBase):
                 "working_shape": tuple(pair.tensor0.shape[2:])}
         if self.options.max_fine_std is not None:
             info["fine_std_dropped"] = sum(p[3].get("fine_std_dropped", 0) for p in parts)
-        if "refined" in parts[0][3]:
-            info["refined"] = sum(p[3]["refined"] for p in parts)
+        refined = [p[3]["refined"] for p in parts if "refined" in p[3]]  # a grid without matches has none
+        if refined:
+            info["refined"] = sum(refined)
         if len(parts) > 1:
             info["grid_shifts"] = len(parts)
         info.update(seconds=time.perf_counter() - t_start,
