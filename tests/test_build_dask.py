@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -164,9 +165,10 @@ def _fail_on_three(k: int) -> int:
     return k
 
 
-def _interrupt_after_first_pair(frames, out: Path, *extra) -> dict[str, int]:
+def _interrupt_after_first_pair(frames, out: Path, *extra) -> dict[str, int] | None:
     """Run the CLI build in a child process and stop it (SIGINT, as Ctrl-C) once a pair is cached;
-    returns the pair cache it left."""
+    returns the pair cache it left, or None when the build got to its end before the stop took
+    effect (a timing matter on a fast or idle machine: the caller tries again)."""
     cmd = [sys.executable, "-m", "nacmosaic.cli", "build", *_cli_args(frames, out, *extra)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -179,18 +181,36 @@ def _interrupt_after_first_pair(frames, out: Path, *extra) -> dict[str, int]:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode != 0, "the build finished before it could be stopped"
+    if proc.returncode == 0:
+        return None
     assert not out.exists()
     return _pair_files(out)
+
+
+#: builds started before one is stopped in time (see :func:`_interrupt_after_first_pair`): with
+#: workers, the pairs reach the cache in item order, so a slow first pair can let the rest arrive
+#: together just before the build ends; about one start in four did so here
+STOP_ATTEMPTS = 5
+
+
+def _stopped_build(frames, out: Path, n_pairs: int, *extra) -> dict[str, int]:
+    """The pair cache of a build of ``frames`` stopped with some but not all of its ``n_pairs``
+    pairs cached; a build that finished, or cached every pair, first is removed and run again."""
+    for _ in range(STOP_ATTEMPTS):
+        left = _interrupt_after_first_pair(frames, out, *extra)
+        if left is not None and 1 <= len(left) < n_pairs:
+            return left
+        for path in out.parent.glob(out.stem + ".*"):  # the mosaic, its sidecars and its .work cache
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    pytest.fail(f"no build of {STOP_ATTEMPTS} was stopped with some but not all of its {n_pairs} pairs cached")
 
 
 @pytest.mark.parametrize("first, then", [(["--workers", "2"], []), ([], ["--workers", "2"])],
                          ids=["stopped-with-workers-resumed-serial", "stopped-serial-resumed-with-workers"])
 def test_a_stopped_build_resumes_from_its_pair_cache(frames, serial, tmp_path, first, then):
     out = tmp_path / "mosaic.tif"
-    left = _interrupt_after_first_pair(frames, out, *first)
     n_pairs = len(_pair_files(serial))
-    assert 1 <= len(left) < n_pairs, f"stopped with {len(left)} of {n_pairs} pairs cached"
+    left = _stopped_build(frames, out, n_pairs, *first)
     workers = int(then[1]) if then else 1
     build_mosaic(frames, out, _config(workers=workers))
     after = _pair_files(out)
