@@ -18,6 +18,7 @@ Errors are distances (px) from the true position of image0's point in image1.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import sys
 import time
 from pathlib import Path
@@ -57,7 +58,7 @@ def cost(model_path: str, matches: int) -> None:
         t0 = time.perf_counter()
         patches = np.stack([extract_patches(image, pts, refiner.patch), extract_patches(image, pts + 0.3, refiner.patch)], 1)
         t1 = time.perf_counter()
-        refiner._session.run(None, {refiner._input: patches})
+        refiner.run_graph(patches)
         t2 = time.perf_counter()
         best_sample, best_graph = min(best_sample, t1 - t0), min(best_graph, t2 - t1)
     print(f"{matches} matches, one pass: patch sampling {best_sample * 1000:.1f} ms, graph {best_graph * 1000:.1f} ms")
@@ -68,12 +69,12 @@ def calibration(model_path: str, dem_seed: int, width: int, height: int) -> None
 
     from nacmosaic.match.loftr_onnx import LoftrOnnxMatcher
     from nacmosaic.match.loftr_prepare import prepare_pair
-    from nacmosaic.match.options import LoftrOptions
     from synth.dem import generate_dem
     from synth.render import Sun, render_ortho
 
-    matcher = LoftrOnnxMatcher(model_path, LoftrOptions(refine=False))
-    refiner = LoftrOnnxMatcher(model_path).refiner
+    with_stage = LoftrOnnxMatcher(model_path)
+    refiner = with_stage.refiner
+    matcher = with_stage.with_options(replace(with_stage.options, refine=False))  # same sessions, stage off
     dem = generate_dem((height + 64, width + 64), pixel_size=10.0, seed=dem_seed, config="highlands")
     rows = []
     for az in AZIMUTHS:

@@ -60,6 +60,13 @@ class PatchRefiner:
             raise ModelError(f"{graph}: not a loadable ONNX graph ({first_line(err, 160)})") from None
         self._input = self._session.get_inputs()[0].name
 
+    def run_graph(self, patches: np.ndarray) -> np.ndarray:
+        """(M, 3) graph output for ready patches (M, 2, P, P) float32: (dx, dy) px, log_b."""
+        out = self._session.run(None, {self._input: patches})[0]
+        if out.shape != (len(patches), 3):
+            raise ModelError(f"refinement graph returned shape {out.shape} for {len(patches)} matches")
+        return out
+
     def predict(self, image0: np.ndarray, image1: np.ndarray, points0: np.ndarray, points1: np.ndarray) -> np.ndarray:
         """(M, 3) raw network output for patches at ``points0`` / ``points1``: (dx, dy) px, log_b."""
         parts = []
@@ -67,10 +74,7 @@ class PatchRefiner:
             stop = start + MATCHES_PER_RUN
             patches = np.stack([extract_patches(image0, points0[start:stop], self.patch),
                                 extract_patches(image1, points1[start:stop], self.patch)], 1)
-            out = self._session.run(None, {self._input: patches})[0]
-            if out.shape != (len(patches), 3):
-                raise ModelError(f"refinement graph returned shape {out.shape} for {len(patches)} matches")
-            parts.append(out)
+            parts.append(self.run_graph(patches))
         return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
 
     def refine(self, image0: np.ndarray, image1: np.ndarray, points0: np.ndarray, points1: np.ndarray) -> RefineResult:
