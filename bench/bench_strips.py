@@ -39,32 +39,50 @@ MIN_OVERLAP_PX = 64
 ELEVATION_DEG = 5.0
 
 
-def make_strips(out: Path, orbits: int, width: int, lines: int, pixel: float, drift: float, jitter: float,
-                shadow_reach: int) -> list[Path]:
-    """Render the strips (skipping those already there); returns their paths, the anchor first."""
+def _strip_configs(out: Path, orbits: int, width: int, lines: int, pixel: float, drift: float, jitter: float,
+                   shadow_reach: int, block_lines: int) -> list[tuple[Path, object]]:
+    """(path, StripConfig) of every strip, the anchor first."""
     from synth.pointing import PointingErrorConfig
-    from synth.strip import StripConfig, write_strip
+    from synth.strip import StripConfig
 
-    out.mkdir(parents=True, exist_ok=True)
     ov = max(int(round(LE_RE_OVERLAP * width)), MIN_OVERLAP_PX)
     pair_w = 2 * width - ov
-    paths = []
+    todo = []
     for o, (fx, fy, az) in enumerate(ORBITS[:orbits]):
         for side in range(2):
             k = 2 * o + side
-            path = out / f"orbit{'ABCD'[o]}_{'LR'[side]}E.tif"
-            paths.append(path)
-            if path.exists():
-                continue
             err = PointingErrorConfig(drift_px=0.0 if k == 0 else drift, jitter_px=0.0 if k == 0 else jitter, seed=k)
             x0 = (fx * pair_w + side * (width - ov)) * pixel
             cfg = StripConfig(width=width, lines=lines, pixel_size=pixel, offset_x_m=x0, offset_y_m=fy * lines * pixel,
                               sun_azimuth_deg=az, sun_elevation_deg=ELEVATION_DEG, error=err, dem_seed=7,
-                              shadow_reach_px=shadow_reach)
-            t = time.perf_counter()
-            write_strip(path, cfg, overwrite=True)
-            print(f"made {path.name} in {time.perf_counter() - t:.0f} s", flush=True)
-    return paths
+                              shadow_reach_px=shadow_reach, block_lines=block_lines)
+            todo.append((out / f"orbit{'ABCD'[o]}_{'LR'[side]}E.tif", cfg))
+    return todo
+
+
+def _render_one(job: tuple[Path, object]) -> tuple[str, float]:
+    from synth.strip import write_strip
+
+    path, cfg = job
+    t = time.perf_counter()
+    write_strip(path, cfg, overwrite=True)
+    return path.name, time.perf_counter() - t
+
+
+def make_strips(out: Path, orbits: int, width: int, lines: int, pixel: float, drift: float, jitter: float,
+                shadow_reach: int, block_lines: int = 4096, jobs: int = 1) -> list[Path]:
+    """Render the strips (skipping those already there; ``jobs`` at once, each in its own process,
+    as rendering is single-threaded); returns their paths, the anchor first."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    out.mkdir(parents=True, exist_ok=True)
+    todo = _strip_configs(out, orbits, width, lines, pixel, drift, jitter, shadow_reach, block_lines)
+    missing = [job for job in todo if not job[0].exists()]
+    if missing:
+        with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(missing)))) as pool:
+            for name, seconds in pool.map(_render_one, missing):
+                print(f"made {name} in {seconds:.0f} s", flush=True)
+    return [path for path, _ in todo]
 
 
 def strip_errors(report: dict) -> dict:
@@ -254,6 +272,10 @@ def main() -> None:
     ap.add_argument("--drift-px", type=float, default=30.0)
     ap.add_argument("--jitter-px", type=float, default=1.0)
     ap.add_argument("--shadow-reach", type=int, default=1024, help="px of terrain casting shadows into a block")
+    ap.add_argument("--block-lines", type=int, default=4096,
+                    help="lines rendered per block (4096: about 1.6 GB per rendering process, 1.8 times faster "
+                         "than 1024, which renders each block's shadow reach and DEM margin again)")
+    ap.add_argument("--render-jobs", type=int, default=2, help="strips rendered at once (one process each)")
     ap.add_argument("--matcher", default=None, help="default: the learned matcher")
     ap.add_argument("--workdir", type=Path, default=Path("bench_strips_data"))
     ap.add_argument("--compare-off", action="store_true", help="also build with --along-track off")
@@ -262,6 +284,7 @@ def main() -> None:
     ap.add_argument("--adjust-only", action="store_true",
                     help="stop each build after the adjustment and report its errors alone (matches from the "
                          "pair cache of an earlier run with the same --workdir and mode; no mosaic is written)")
+    ap.add_argument("--render-only", action="store_true", help="render the strips, build nothing")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -272,10 +295,12 @@ def main() -> None:
     pixel = 1.0 if args.summed else 0.5
     t0 = time.perf_counter()
     paths = make_strips(args.workdir / "strips", args.orbits, width, lines, pixel, args.drift_px, args.jitter_px,
-                        args.shadow_reach)
+                        args.shadow_reach, args.block_lines, args.render_jobs)
     n, mpx = len(paths), len(paths) * width * lines / 1e6
     print(f"{n} strips of {width} x {lines} px ({mpx:.0f} Mpx in), ready in {time.perf_counter() - t0:.0f} s; "
           f"load average {' '.join(f'{v:.1f}' for v in __import__('os').getloadavg())}")
+    if args.render_only:
+        return
     modes = ["off"] if args.only_off else ["auto", "off"] if args.compare_off else ["auto"]
     for mode in modes:
         tag = mode if mode == "off" else f"{mode}_k{args.knot_spacing or 'default'}"

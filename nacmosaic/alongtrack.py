@@ -52,6 +52,10 @@ INVERSE_ITERATIONS = 4
 CURVE_SAMPLES = 257
 #: the fixed-point inversion stops once an iteration moves the displacement by less (pixels)
 INVERSE_TOLERANCE_PX = 1e-4
+#: compositing solves the displacement on a lattice at most this many output pixels apart...
+LATTICE_MAX_STEP = 16
+#: ...and finer where needed to keep its interpolation this close to the solve (pixels)
+LATTICE_TOLERANCE_PX = 0.01
 
 
 def check_mode(mode: str) -> str:
@@ -203,21 +207,73 @@ class DisplacedPull:
 
     def source(self, frame, grid, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Frame pixel-centre coordinates (sx, sy) sampled for output grid pixels (gx, gy) of
-        ``grid``: fixed-point steps p = H^-1(q - D(t(p))), at most :data:`INVERSE_ITERATIONS`,
-        until the displacement changes by under :data:`INVERSE_TOLERANCE_PX`."""
+        ``grid``: p = H^-1(q - d(q)), with the displacement d(q) = D(t(p)) solved by fixed-point
+        steps (:meth:`displacement_at`). On a 2-D window d is solved on a lattice of every
+        :meth:`lattice_step`-th pixel and interpolated (bilinear) between: d is smooth, the
+        interpolation is off by at most :data:`LATTICE_TOLERANCE_PX`, and the geometry itself (H,
+        the frame's georeferencing) is still evaluated at every pixel."""
+        from nacmosaic.grid import grid_to_frame
+
+        gx, gy = np.asarray(gx, np.float64), np.asarray(gy, np.float64)
+        step = self.lattice_step
+        if gx.ndim == 2 and step > 1 and min(gx.shape) > 2 * step:
+            rows, r_seg, r_t = _lattice_axis(gx.shape[0], step)
+            cols, c_seg, c_t = _lattice_axis(gx.shape[1], step)
+            coarse = self.displacement_at(frame, grid, gx[np.ix_(rows, cols)], gy[np.ix_(rows, cols)])
+            # across first, on the lattice's few rows; then along, gathering whole rows (cheap)
+            across = coarse[:, c_seg] * (1.0 - c_t)[None, :, None] + coarse[:, c_seg + 1] * c_t[None, :, None]
+            d = across[r_seg] * (1.0 - r_t)[:, None, None]
+            d += across[r_seg + 1] * r_t[:, None, None]
+        else:
+            d = self.displacement_at(frame, grid, gx, gy)
+        px, py = _project(self.matrix, gx - d[..., 0], gy - d[..., 1])
+        return grid_to_frame(frame, grid, px, py)
+
+    def displacement_at(self, frame, grid, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """d(q) (shape of ``gx`` + (2,), grid pixels) at output grid pixels q = (gx, gy): fixed-point
+        steps d = D(t(H^-1(q - d))), at most :data:`INVERSE_ITERATIONS`, until d changes by under
+        :data:`INVERSE_TOLERANCE_PX`."""
         from nacmosaic.grid import grid_to_frame
 
         px, py = _project(self.matrix, gx, gy)
-        sx, sy = grid_to_frame(frame, grid, px, py)
+        _, sy = grid_to_frame(frame, grid, px, py)
         last = np.zeros(np.shape(gx) + (2,))
+        d = last
         for _ in range(INVERSE_ITERATIONS):
             d = self.displacement.at_fast(sy).reshape(*np.shape(gx), 2)
-            px, py = _project(self.matrix, gx - d[..., 0], gy - d[..., 1])
-            sx, sy = grid_to_frame(frame, grid, px, py)
             if np.abs(d - last).max(initial=0.0) < INVERSE_TOLERANCE_PX:
                 break
+            px, py = _project(self.matrix, gx - d[..., 0], gy - d[..., 1])
+            _, sy = grid_to_frame(frame, grid, px, py)
             last = d
-        return sx, sy
+        return d
+
+    @cached_property
+    def lattice_step(self) -> int:
+        """Lattice spacing (output pixels) of :meth:`source`: the largest power of two up to
+        :data:`LATTICE_MAX_STEP` whose bilinear error bound, step^2 / 8 times the largest
+        second difference of D between whole lines, stays under :data:`LATTICE_TOLERANCE_PX`
+        (output and frame pixels are taken as alike in size: mosaics keep the finest input's)."""
+        per_line = self.displacement._per_line
+        if len(per_line) < 3:
+            return 1
+        curvature = float(np.abs(per_line[2:] - 2 * per_line[1:-1] + per_line[:-2]).max())
+        step = LATTICE_MAX_STEP
+        while step > 1 and step * step / 8.0 * curvature > LATTICE_TOLERANCE_PX:
+            step //= 2
+        return step
+
+
+def _lattice_axis(n: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lattice indices along an axis of ``n`` pixels (every ``step``-th and the last), and per
+    pixel its lattice segment and position within it (0..1)."""
+    nodes = np.arange(0, n, step)
+    if nodes[-1] != n - 1:
+        nodes = np.append(nodes, n - 1)
+    i = np.arange(n)
+    seg = np.minimum(np.searchsorted(nodes, i, side="right") - 1, len(nodes) - 2)
+    t = (i - nodes[seg]) / (nodes[seg + 1] - nodes[seg])
+    return nodes, seg, t
 
 
 def _project(p: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

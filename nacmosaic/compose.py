@@ -283,17 +283,22 @@ def compose_tile(job: TileJob) -> tuple[np.ndarray, bool]:
     hc0, hr0 = c - halo, r - halo
     hw, hh = w + 2 * halo, h + 2 * halo
     ramp = float(config.edge_ramp)
-    values, weights = [], []
+    warped = []
     for pl in job.placements:
         wp = warp_to_grid(pl.frame, job.grid, hc0, hr0, hw, hh, pull=pl.pull)
-        if not wp.valid.any():
-            continue
-        values.append(wp.values * np.float32(pl.gain))
-        weights.append(_weights(wp.values, wp.valid, pl.shadow_level, ramp, config.shadow_weight))
-    if not values:
+        if wp.valid.any():
+            warped.append((pl, wp))
+    if not warped:
         return np.full((h, w), job.nodata, dtype=job.dtype), False
-    mosaic, valid = _blender(config)(values, weights)
     inner = (slice(halo, halo + h), slice(halo, halo + w))
+    if len(warped) == 1:
+        # One frame alone: every blender gives its pixels back (multiband to float32 round-off,
+        # under 0.01 of a count), so skip the weights and the pyramid; most of a strip's area is here.
+        pl, wp = warped[0]
+        return to_dtype(wp.values[inner] * np.float32(pl.gain), wp.valid[inner], job.dtype, job.nodata), True
+    values = [wp.values * np.float32(pl.gain) for pl, wp in warped]
+    weights = [_weights(wp.values, wp.valid, pl.shadow_level, ramp, config.shadow_weight) for pl, wp in warped]
+    mosaic, valid = _blender(config)(values, weights)
     return to_dtype(mosaic[inner], valid[inner], job.dtype, job.nodata), True
 
 
@@ -332,7 +337,8 @@ def write_cog(src: Path, dst: Path, named: Path | None = None) -> None:
     try:
         with gdal_failures() as failures:
             rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=BLOCK_PX,
-                                 overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER")
+                                 overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER",
+                                 num_threads="ALL_CPUS")  # deflate is most of the copy; blocks compress apart
     except (RasterioError, CPLE_BaseError) as err:
         raise write_failure(named or dst, err, "write the COG") from None
     if failures:

@@ -43,6 +43,8 @@ MIN_FRAME_SIDE = 2
 READ_PAD_PX = 2
 #: read the source decimated (area average) above this many source pixels per output pixel
 DECIMATED_READ_STEP = 1.5
+#: the read's sampling step is measured at every this many output rows and columns
+SAMPLING_STEP_STRIDE = 8
 #: remap coordinate given to non-finite sample points: outside any buffer, so they read invalid
 _OUTSIDE = -10.0
 #: an output pixel is valid when its interpolated mask weight is this close to 1 (all neighbours valid)
@@ -295,10 +297,17 @@ def _remap(src: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, interpolation:
 
 
 def _sampling_step(src_x: np.ndarray, src_y: np.ndarray) -> float:
+    """Median source-pixel distance between neighbouring output pixels, from the neighbours of
+    every :data:`SAMPLING_STEP_STRIDE`-th output row and column (the mapping is smooth; all of
+    them cost as much as the read itself)."""
     if src_x.ndim != 2 or min(src_x.shape) < 2:
         return 1.0
-    dx = np.hypot(np.diff(src_x, axis=1), np.diff(src_y, axis=1))
-    dy = np.hypot(np.diff(src_x, axis=0), np.diff(src_y, axis=0))
+    k = SAMPLING_STEP_STRIDE
+    rows, cols = slice(None, src_x.shape[0] - 1, k), slice(None, src_x.shape[1] - 1, k)
+    dx = np.hypot(src_x[rows, 1:][:, cols] - src_x[rows, :-1][:, cols],
+                  src_y[rows, 1:][:, cols] - src_y[rows, :-1][:, cols])
+    dy = np.hypot(src_x[1:, cols][rows] - src_x[:-1, cols][rows],
+                  src_y[1:, cols][rows] - src_y[:-1, cols][rows])
     vals = np.concatenate([dx[np.isfinite(dx)], dy[np.isfinite(dy)]])
     return float(np.median(vals)) if vals.size else 1.0
 

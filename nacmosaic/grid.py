@@ -100,8 +100,22 @@ def frame_to_grid(frame: Frame, grid: MosaicGrid, points_xy: np.ndarray) -> np.n
 def grid_to_frame(frame: Frame, grid: MosaicGrid, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Grid pixel-centre coordinates -> the frame's pixel-centre coordinates under its input
     georeferencing (arrays of any one shape)."""
+    direct = _direct_affine(frame, grid)
+    if direct is not None:  # one affine, without the map-coordinate arrays in between
+        gx, gy = np.asarray(gx, np.float64), np.asarray(gy, np.float64)
+        return direct.a * gx + direct.b * gy + direct.c, direct.d * gx + direct.e * gy + direct.f
     mx, my = grid.pixel_to_map(gx, gy)
     return source_coords(frame, mx, my, grid.crs)
+
+
+def _direct_affine(frame: Frame, grid: MosaicGrid) -> Affine | None:
+    """Grid pixel centre -> frame pixel centre as one affine, when the frame is placed by its own
+    affine transform in the grid's CRS (no reprojection, no index placement); else None."""
+    if frame.placement is not None:
+        return None
+    if grid.crs is not None and frame.crs is not None and not same_crs(grid.crs, frame.crs):
+        return None
+    return Affine.translation(-0.5, -0.5) * ~frame.transform * grid.transform * Affine.translation(0.5, 0.5)
 
 
 def mosaic_grid(frames: Sequence[Frame], crs: CRS | None = None, res: float | None = None,

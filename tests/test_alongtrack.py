@@ -159,7 +159,8 @@ def test_displaced_pull_inverts_the_placement_and_samples_once(tmp_path):
     gy, gx = np.mgrid[20:220, 8:56].astype(np.float64)
     sx, sy = pull.source(frame, grid, gx, gy)
     back = apply(h, np.column_stack([sx.ravel(), sy.ravel()])) + disp.at(sy.ravel())
-    assert np.abs(back - np.column_stack([gx.ravel(), gy.ravel()])).max() < 1e-3
+    # the displacement is solved on a lattice and interpolated (LATTICE_TOLERANCE_PX, 0.01 px)
+    assert np.abs(back - np.column_stack([gx.ravel(), gy.ravel()])).max() < 0.01 + 2e-4
     warped = warp_to_grid(frame, grid, 8, 20, 48, 200, pull=pull)
     assert np.allclose(warped.src_x, sx) and np.allclose(warped.src_y, sy)
     assert warped.valid.all() and np.isfinite(warped.values).all()
@@ -399,3 +400,27 @@ def test_affine_fit_error_counts_a_strips_displacement(tmp_path):
     aff_d, dev_d = final_geotransform(frame, grid, h, disp)
     per_line = np.abs(disp.at(np.arange(240.0))[:, 0])
     assert aff_d == aff and abs(dev_d - per_line.max()) < 0.05, (dev_d, per_line.max())  # was 0 before
+
+
+def test_displaced_pull_on_a_lattice_matches_the_per_pixel_solve(tmp_path):
+    """Compositing solves the displacement on a lattice (every 8th pixel here) and interpolates:
+    within LATTICE_TOLERANCE_PX of solving at every pixel, for drift plus 1 px jitter at a
+    300-line period on 64-line knots."""
+    from nacmosaic.alongtrack import LATTICE_TOLERANCE_PX, INVERSE_TOLERANCE_PX
+
+    frame, _ = _frame(tmp_path, width=300, height=2000)
+    grid = MosaicGrid(None, FRAME_TRANSFORM, 300, 2000)
+    lines = np.arange(2000, dtype=np.float64)
+    true = np.column_stack([6.0 * lines / 2000 + np.sin(2 * np.pi * lines / 300), np.cos(2 * np.pi * lines / 450)])
+    disp = Displacement(2000, 64.0, np.linalg.lstsq(basis(lines, 2000, 64.0).toarray(), true, rcond=None)[0])
+    h = np.array([[1.0, 0.002, 3.0], [-0.001, 1.0, -2.0], [1e-7, 0.0, 1.0]])
+    pull = DisplacedPull(np.linalg.inv(h), disp)
+    assert pull.lattice_step == 8
+    gy, gx = np.mgrid[100:1900, 20:280].astype(np.float64)
+    sx, sy = pull.source(frame, grid, gx, gy)
+    d_exact = pull.displacement_at(frame, grid, gx, gy)
+    ex = np.linalg.inv(h) @ np.stack([gx - d_exact[..., 0], gy - d_exact[..., 1], np.ones_like(gx)]).reshape(3, -1)
+    err = np.hypot(sx.ravel() - ex[0] / ex[2], sy.ravel() - ex[1] / ex[2])
+    assert 0 < err.max() < LATTICE_TOLERANCE_PX + INVERSE_TOLERANCE_PX
+    back = apply(h, np.column_stack([sx.ravel(), sy.ravel()])) + disp.at(sy.ravel())
+    assert np.abs(back - np.column_stack([gx.ravel(), gy.ravel()])).max() < LATTICE_TOLERANCE_PX + 2 * INVERSE_TOLERANCE_PX
