@@ -32,6 +32,9 @@ PAIR_WEIGHT_POINTS = 200.0
 MAX_SOLVER_EVALUATIONS = 200
 #: pairs with fewer correspondences than this do not seed the starting point (a homography needs 4)
 MIN_CHAIN_POINTS = 4
+#: ...and seed it with the pair's full model only when its points spread across at least this
+#: share of their spread along (else with their shift): see :func:`_spread_both_ways`
+CHAIN_MIN_SPREAD_RATIO = 0.2
 #: weight of the gain-1 condition on a fixed frame against one overlap's log-brightness ratio
 FIXED_GAIN_WEIGHT = 10.0
 #: the translation parameters of each model: the regularisation leaves them free
@@ -199,7 +202,7 @@ def _initial(constraints, model, fixed, involved) -> dict:
     adj: dict[int, list] = {f: [] for f in involved}
     for c in constraints:
         if len(c.points_i) >= MIN_CHAIN_POINTS:
-            m = fit(c.points_i, c.points_j, model)  # i -> j
+            m = fit(c.points_i, c.points_j, model if _spread_both_ways(c.points_i) else "translation")  # i -> j
             adj[c.i].append((c.j, np.linalg.inv(m)))
             adj[c.j].append((c.i, m))
     known = {f: np.asarray(h, float) for f, h in fixed.items()}
@@ -212,6 +215,18 @@ def _initial(constraints, model, fixed, involved) -> dict:
                 known[b] = known[a] @ m
                 queue.append(b)
     return known
+
+
+def _spread_both_ways(points: np.ndarray) -> bool:
+    """Whether points (N, 2) spread across as well as along (the smaller principal spread at
+    least :data:`CHAIN_MIN_SPREAD_RATIO` of the larger): an unregularised fit to points along a
+    band (an LE/RE overlap, a strip pair's long overlap) leaves its terms across the band free,
+    and a start from it can lead the solver to a far, folded minimum; such pairs are chained by
+    their shift alone and the regularised solve finds the rest."""
+    if len(points) < 3:
+        return False
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(np.asarray(points, float).T)), 0.0))
+    return bool(spread[0] >= CHAIN_MIN_SPREAD_RATIO * spread[1])
 
 
 def _sparsity(constraints, free, index, k, n_reg) -> lil_matrix:

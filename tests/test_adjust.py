@@ -89,3 +89,25 @@ def test_frame_normalisation_is_about_the_centre_by_half_the_longer_side():
 
     centre, scale = frame_normalisation((0, 0, 320, 480))
     assert list(centre) == [159.5, 239.5] and scale == 240.0
+
+
+def test_a_pair_along_a_thin_band_seeds_the_start_with_its_shift():
+    """Matches along a 20 px band (an LE/RE overlap) 4000 px long, 0.5 px noise: a homography
+    fitted to them alone leaves the terms across the band free and flings the far corners of
+    the frame away; the start chains such a pair by its shift, the adjusted frame stays put."""
+    from nacmosaic.adjust import _initial
+    from nacmosaic.transforms import fit
+
+    rng = np.random.default_rng(3)
+    n = 400
+    pj = np.column_stack([rng.uniform(0, 20, n), rng.uniform(0, 4000, n)])
+    truth = _shift(3.0, -2.0)
+    pi = apply(truth, pj) + rng.normal(0, 0.5, (n, 2))
+    c = Constraint(0, 1, pi, pj)
+    corners = np.array([[0, 0], [5000, 0], [0, 4000], [5000, 4000]], float)
+    loose = fit(pj, pi, "homography")
+    assert np.abs(apply(loose, corners) - apply(truth, corners)).max() > 10.0  # what a full-model seed does
+    start = _initial([c], "homography", {0: np.eye(3)}, [0, 1])[1]
+    assert np.abs(apply(start, corners) - apply(truth, corners)).max() < 0.2
+    sol = adjust(2, [c], "homography", {0: np.eye(3)}, np.array([[2500, 2000], [2500, 2000.0]]), np.array([2500.0, 2500.0]))
+    assert np.abs(apply(sol.transforms[1], corners) - apply(truth, corners)).max() < 1.0
