@@ -159,3 +159,23 @@ def test_multiband_stays_within_the_contributing_inputs(tmp_path):
     assert np.isfinite(out).all()
     assert (out >= lo).all() and (out <= hi).all(), (float((out - lo).min()), float((out - hi).max()))
     assert out.min() >= 0.0  # every input is >= 0: no negative I/F
+
+
+@pytest.mark.parametrize("name", sorted(BLENDERS))
+def test_a_frame_alone_blends_to_its_own_pixels(name):
+    """What lets compositing skip weights and blending where one frame alone reaches a tile:
+    every blender gives a lone frame's valid pixels back (to float32 round-off), whatever its
+    holes, edges and shadows."""
+    from nacmosaic.compose import _weights
+
+    rng = np.random.default_rng(5)
+    v = gaussian_filter(rng.normal(0, 1, (300, 260)), 3).astype(np.float32) * 400 + 1500
+    valid = np.ones(v.shape, bool)
+    valid[:, :70] = False
+    valid[220:, :] = False
+    valid[100:130, 150:190] = False
+    v = np.where(valid, v, 0).astype(np.float32)
+    w = _weights(v, valid, float(np.percentile(v[valid], 30)), 64.0, 0.05)
+    out, ok = get_blender(name)([v], [w])
+    assert (ok == valid).all()
+    assert np.abs(out - v)[valid].max() < 0.01
