@@ -303,11 +303,8 @@ def _sampling_step(src_x: np.ndarray, src_y: np.ndarray) -> float:
     if src_x.ndim != 2 or min(src_x.shape) < 2:
         return 1.0
     k = SAMPLING_STEP_STRIDE
-    rows, cols = slice(None, src_x.shape[0] - 1, k), slice(None, src_x.shape[1] - 1, k)
-    dx = np.hypot(src_x[rows, 1:][:, cols] - src_x[rows, :-1][:, cols],
-                  src_y[rows, 1:][:, cols] - src_y[rows, :-1][:, cols])
-    dy = np.hypot(src_x[1:, cols][rows] - src_x[:-1, cols][rows],
-                  src_y[1:, cols][rows] - src_y[:-1, cols][rows])
+    dx = np.hypot(np.diff(src_x[::k], axis=1)[:, ::k], np.diff(src_y[::k], axis=1)[:, ::k])
+    dy = np.hypot(np.diff(src_x[:, ::k], axis=0)[::k], np.diff(src_y[:, ::k], axis=0)[::k])
     vals = np.concatenate([dx[np.isfinite(dx)], dy[np.isfinite(dy)]])
     return float(np.median(vals)) if vals.size else 1.0
 
