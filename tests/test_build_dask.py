@@ -170,7 +170,10 @@ def _interrupt_after_first_pair(frames, out: Path, *extra) -> dict[str, int] | N
     returns the pair cache it left, or None when the build got to its end before the stop took
     effect (a timing matter on a fast or idle machine: the caller tries again)."""
     cmd = [sys.executable, "-m", "nacmosaic.cli", "build", *_cli_args(frames, out, *extra)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # Ctrl-C as a terminal delivers it: a harness that runs the suite in the background (a shell
+    # without job control) passes SIGINT on ignored, and Python then keeps ignoring it.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         stop = time.monotonic() + 120
         while not _pair_files(out) and proc.poll() is None and time.monotonic() < stop:
