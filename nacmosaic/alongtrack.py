@@ -178,6 +178,12 @@ class Displacement:
         table = self._per_line
         return np.stack([np.interp(t, lines, table[:, 0]), np.interp(t, lines, table[:, 1])], axis=1)
 
+    def max_second_difference(self) -> float:
+        """Largest second difference of D between whole lines (pixels per line squared, either
+        axis); 0 for a frame of under 3 lines."""
+        d = self._per_line
+        return float(np.abs(d[2:] - 2 * d[1:-1] + d[:-2]).max()) if len(d) >= 3 else 0.0
+
     def knot_lines(self) -> np.ndarray:
         """Frame lines (pixel-centre coordinates) of the knots, both ends included."""
         spans = n_spans(self.lines, self.spacing)
@@ -254,10 +260,9 @@ class DisplacedPull:
         :data:`LATTICE_MAX_STEP` whose bilinear error bound, step^2 / 8 times the largest
         second difference of D between whole lines, stays under :data:`LATTICE_TOLERANCE_PX`
         (output and frame pixels are taken as alike in size: mosaics keep the finest input's)."""
-        per_line = self.displacement._per_line
-        if len(per_line) < 3:
+        if self.displacement.lines < 3:
             return 1
-        curvature = float(np.abs(per_line[2:] - 2 * per_line[1:-1] + per_line[:-2]).max())
+        curvature = self.displacement.max_second_difference()
         step = LATTICE_MAX_STEP
         while step > 1 and step * step / 8.0 * curvature > LATTICE_TOLERANCE_PX:
             step //= 2
