@@ -15,7 +15,8 @@ them), only those across track and the perspective terms.
 
 Parameters: each free frame's normalised plane parameters (as in :mod:`nacmosaic.adjust`), then
 each strip's spline in its gauge basis (``m`` columns per axis). The Jacobian is assembled
-sparse: analytic for the spline and priors (linear), forward differences for the plane part.
+sparse: analytic for the spline and priors (linear), forward differences for the plane part;
+the solve takes direct damped Gauss-Newton steps (:mod:`nacmosaic.robust_lsq`).
 """
 
 from __future__ import annotations
@@ -25,22 +26,17 @@ from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 
 from nacmosaic.adjust import _N_PARAMS, _TRANSLATION_PARAMS, PAIR_WEIGHT_POINTS, _matrix
 from nacmosaic.alongtrack import (DEFAULT_TENSION, Displacement, basis, basis_derivative, gauge_basis,
                                   n_coefficients, second_differences)
+from nacmosaic.robust_lsq import minimize_soft_l1
 from nacmosaic.transforms import apply
 
 #: forward-difference step of the normalised plane parameters (dimensionless; a frame edge moves
 #: by this times its half-size, about 1e-3 px on a 5000 px frame)
 JACOBIAN_STEP = 1e-7
-#: options of the solver's sparse (LSMR) trust-region steps: its default extra regularisation of
-#: each step stalled some solves (reduced bench with the truth's matches, 256-line knots: 200
-#: evaluations without meeting ``ftol``, 1.9 px RMS against 0.7 px once converged in under 50);
-#: the priors keep the problem well posed without it
-TRUST_REGION_OPTIONS = {"regularize": False}
 #: a strip is held from its this-many-th first to its this-many-th last correspondence with a
 #: held frame: a stray match or two past the others does not extend it
 MIN_HOLD_POINTS = 3
@@ -139,9 +135,8 @@ def solve(constraints, model: str, fixed: Mapping[int, np.ndarray], free: Sequen
     theta0 = np.zeros(lay.size)
     theta0[:len(theta_plane0)] = theta_plane0
     if lay.size and constraints:
-        sol = least_squares(fun, theta0, jac=jac, loss="soft_l1", f_scale=loss_scale_px, x_scale="jac",
-                            method="trf", max_nfev=max_nfev, tr_options=TRUST_REGION_OPTIONS)
-        theta, message = sol.x, str(sol.message)
+        sol = minimize_soft_l1(fun, jac, theta0, loss_scale_px, max_nfev)
+        theta, message = sol.x, sol.message
     else:
         theta, message = theta0, "nothing to solve"
     hs = transforms(theta)
