@@ -303,7 +303,7 @@ def main() -> None:
         return
     modes = ["off"] if args.only_off else ["auto", "off"] if args.compare_off else ["auto"]
     for mode in modes:
-        tag = mode if mode == "off" else f"{mode}_k{args.knot_spacing or 'default'}"
+        tag = mode if mode == "off" else f"{mode}_k{format(args.knot_spacing, 'g') if args.knot_spacing else 'default'}"
         r = run_build(paths, args.workdir / f"mosaic_{tag}.tif", args.matcher, mode, args.knot_spacing,
                       args.adjust_only)
         print_result(f"along-track {tag}", r, n, mpx)
