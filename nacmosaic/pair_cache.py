@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 #: hex digits of the SHA-256 kept in a cache file's name (80 bits: no collision in any one build)
 KEY_DIGITS = 20
 #: raised when what a cached pair means changes, so older cache files are never read as current
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 
 class PairCache:

@@ -16,7 +16,7 @@ import numpy as np
 from nacmosaic.frames import Frame
 from nacmosaic.grid import MosaicGrid
 from nacmosaic.match.base import Matches
-from nacmosaic.strip_pairs import estimate_pieces, is_strip_pair, long_axis, window_centres
+from nacmosaic.strip_pairs import estimate_pieces, is_strip_pair, local_transform, long_axis, window_centres
 from nacmosaic.transforms import apply, estimate, spread_points
 from nacmosaic.warp import Warped, warp_box, warp_to_grid, work_to_grid
 
@@ -159,22 +159,28 @@ def match_in_pieces(matcher, a: Warped, b: Warped, size: int) -> Matches:
     return Matches(*(np.concatenate([p[k] for p in parts]) for k in range(3)))
 
 
-def refine(job: PairJob, hc: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Match full-resolution windows, frame j warped by ``hc`` so the matcher sees nearly aligned
-    images; returns correspondences (N, 2) in grid pixels, frame i's and frame j's. A strip pair's
-    windows tile its whole overlap along the strip, ends included, placed across it by the
-    ``anchors`` (inliers of ``hc``; :func:`nacmosaic.strip_pairs.window_centres`); any other
-    pair's sit on up to ``config.refine_windows`` spread anchors."""
+def refine(job: PairJob, hc: np.ndarray, anchors_i: np.ndarray,
+           anchors_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Match full-resolution windows, frame j warped so the matcher sees nearly aligned images;
+    returns correspondences (N, 2) in grid pixels, frame i's and frame j's. ``anchors_i`` and
+    ``anchors_j``: the inlier correspondences of the fit ``hc`` (i to j). A strip pair's windows
+    tile its whole overlap along the strip, ends included, placed across it by the anchors
+    (:func:`nacmosaic.strip_pairs.window_centres`), each warped by the local fit of the anchors
+    near it (:func:`nacmosaic.strip_pairs.local_transform`); any other pair's sit on up to
+    ``config.refine_windows`` spread anchors, warped by ``hc``."""
     col0, row0, col1, row1 = job.box
     size = job.config.refine_size
     if job.strip:
-        centres = window_centres(job.box, anchors, size)
+        centres = window_centres(job.box, anchors_i, size)
+        axis = long_axis(job.box)
+        pulls = [local_transform(anchors_i, anchors_j, c, axis, job.config.model, hc) for c in centres]
     else:  # no more windows than it takes to tile the overlap once
         n_windows = min(job.config.refine_windows, max(1, int(math.ceil((col1 - col0) * (row1 - row0) / size ** 2))))
-        centres = anchors[spread_points(anchors, n_windows)] if len(anchors) else np.zeros((0, 2))
+        centres = anchors_i[spread_points(anchors_i, n_windows)] if len(anchors_i) else np.zeros((0, 2))
+        pulls = [hc] * len(centres)
     out_i, out_j = [], []
-    for cx, cy in centres:
-        found = _refine_window(job, hc, cx, cy)
+    for (cx, cy), pull in zip(centres, pulls):
+        found = _refine_window(job, pull, cx, cy)
         if found is not None:
             out_i.append(found[0])
             out_j.append(found[1])

@@ -260,7 +260,7 @@ def _fine_fit(job: PairJob, coarse: CoarseFit):
     config = job.config
     p0, p1, inl = coarse.p0, coarse.p1, coarse.inliers
     if coarse.decimation > FULL_RESOLUTION:
-        fi, fj = refine(job, coarse.h, p0[inl])
+        fi, fj = refine(job, coarse.h, p0[inl], p1[inl])
     else:  # the overlap was already matched at full resolution
         fi, fj = p0, p1
     if len(fi) < config.min_inliers:
@@ -272,7 +272,7 @@ def _fine_fit(job: PairJob, coarse: CoarseFit):
     # one refinement leaves a bias that grows with the residual the coarse fit left; matching again
     # with frame j warped by the refined fit starts nearer zero offset.
     for _ in range(config.refine_passes - 1):
-        gi, gj = refine(job, hf, fi[inl_f])
+        gi, gj = refine(job, hf, fi[inl_f], fj[inl_f])
         if len(gi) < config.min_inliers:
             break
         h2, inl2 = job.estimate(gi, gj, config.threshold)

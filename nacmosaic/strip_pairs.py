@@ -35,6 +35,9 @@ POINTS_PER_WINDOW = 48
 PIECE_POINTS_PER_PARAMETER = 4
 #: the local transform: at most an affine (a piece is too short to tell perspective terms)
 _LOCAL = {"translation": "translation", "similarity": "similarity", "affine": "affine", "homography": "affine"}
+#: a strip pair's refinement window is warped by the local fit of the correspondences within
+#: this many grid pixels of its centre along the overlap (:func:`local_transform`)
+LOCAL_REACH_PX = PIECE_PX
 
 
 def is_strip_pair(frame_i, frame_j, mode: str) -> bool:
@@ -93,6 +96,32 @@ def window_centres(box: tuple[int, int, int, int], anchors: np.ndarray, size: in
     out = np.empty((len(along), 2))
     out[:, axis], out[:, 1 - axis] = along, across
     return out
+
+
+def local_transform(points_i: np.ndarray, points_j: np.ndarray, centre, axis: int, model: str,
+                    fallback: np.ndarray, reach: float = LOCAL_REACH_PX) -> np.ndarray:
+    """The local ``model`` transform (i to j, 3x3, grid pixels; at most an affine) of the
+    correspondences within ``reach`` grid pixels of ``centre`` (x, y) along ``axis`` (0: x,
+    1: y), or of the nearest ones when fewer are that close; ``fallback`` when there are too few
+    points for a piece (:data:`PIECE_POINTS_PER_PARAMETER`).
+
+    Why: along a full-size strip pair the relative drift bends the mapping from one frame to
+    the other by tens of pixels, so the pair's single least-squares transform sends a window far
+    from its match; the local fit puts the window within the coarse match's error of it."""
+    points_i = np.asarray(points_i, np.float64).reshape(-1, 2)
+    points_j = np.asarray(points_j, np.float64).reshape(-1, 2)
+    local = _LOCAL[model]
+    need = PIECE_POINTS_PER_PARAMETER * MIN_POINTS[local]
+    if len(points_i) < need:
+        return fallback
+    gap = np.abs(points_i[:, axis] - float(centre[axis]))
+    near = np.flatnonzero(gap <= reach)
+    if len(near) < need:
+        near = np.argsort(gap, kind="stable")[:need]
+    try:
+        return fit(points_i[near], points_j[near], local)
+    except ValueError:  # degenerate (e.g. collinear) points
+        return fallback
 
 
 def point_budget(box: tuple[int, int, int, int], max_points: int, size: int) -> int:

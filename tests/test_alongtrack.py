@@ -331,6 +331,34 @@ def test_refinement_along_a_narrow_le_re_overlap_holds_the_strip_ends(tmp_path):
     assert max(found) < 0.5, found
 
 
+@pytest.mark.slow  # about 35 s: two rendered 400 x 4000 strips, one build with the learned matcher
+def test_an_le_re_pair_bending_by_tens_of_pixels_holds_on_its_first_registration(tmp_path):
+    """An LE/RE pair whose RE strip drifts 30 px (a shape 11.6 px from any straight line: what a
+    full-length NAC strip's drift does over 52,224 lines): the pair's single transform sends
+    refinement windows pixels off their match. Before each window was warped by the local fit
+    of the coarse matches near it, the first registration failed and only the dense retry
+    (4 grid shifts, 126 s for the test) rescued it here (at full size it failed too); now the
+    first holds (3457 matches, 35 s) and places the RE strip at 0.47 px RMS (the dense retry's
+    twice as many matches: 0.32)."""
+    from nacmosaic.build import BuildConfig, build_mosaic
+    from synth.strip import StripConfig, write_strip
+
+    width, overlap = 400, 64
+    paths = []
+    for k in range(2):
+        err = PointingErrorConfig(drift_px=0.0 if k == 0 else 30.0, jitter_px=0.0 if k == 0 else 0.5,
+                                  jitter_period_lines=(1000.0, 3000.0), seed=2 * k)
+        cfg = StripConfig(width=width, lines=LINES, offset_x_m=k * (width - overlap) * 0.5, sun_azimuth_deg=0.0,
+                          sun_elevation_deg=15.0, error=err, dem_seed=11, shadow_reach_px=64)
+        paths.append(tmp_path / f"{'LR'[k]}E.tif")
+        write_strip(paths[-1], cfg)
+    report = build_mosaic(paths, tmp_path / "m.tif", BuildConfig(anchor="LE.tif"))
+    pair = report["pairs"][0]
+    assert pair["accepted"] and pair["grid_shifts"] == 1, pair  # 1: the plain matcher, no dense retry
+    per_line = _line_errors(report["frames"][1], report)
+    assert float(np.sqrt(np.mean(per_line ** 2))) < 0.75
+
+
 def _line_errors(row: dict, report: dict) -> np.ndarray:
     """RMS over 10 / 50 / 90 % across of a built strip's distance (grid px) from its truth, every
     4th line (as bench/bench_strips.py measures it)."""
@@ -424,3 +452,28 @@ def test_displaced_pull_on_a_lattice_matches_the_per_pixel_solve(tmp_path):
     assert 0 < err.max() < LATTICE_TOLERANCE_PX + INVERSE_TOLERANCE_PX
     back = apply(h, np.column_stack([sx.ravel(), sy.ravel()])) + disp.at(sy.ravel())
     assert np.abs(back - np.column_stack([gx.ravel(), gy.ravel()])).max() < LATTICE_TOLERANCE_PX + 2 * INVERSE_TOLERANCE_PX
+
+
+def test_a_strip_windows_local_transform_follows_the_bend_one_transform_misses():
+    from nacmosaic.strip_pairs import local_transform
+    from nacmosaic.transforms import fit
+
+    rng = np.random.default_rng(4)
+    n = 3000
+    lines = 50000.0
+    # coarse inliers along a 60 px LE/RE band bending by tens of pixels over a full-length strip
+    p0 = np.column_stack([rng.uniform(300, 360, n), rng.uniform(0, lines, n)])
+
+    def bend(y):
+        t = y / lines
+        return np.column_stack([25 * np.sin(2 * np.pi * t), 15 * np.cos(3 * np.pi * t)])
+
+    p1 = p0 + [3.0, -2.0] + bend(p0[:, 1]) + rng.normal(0, 0.5, p0.shape)
+    one = fit(p0, p1, "homography")
+    centres = np.column_stack([np.full(40, 330.0), np.linspace(500, lines - 500, 40)])
+    truth = centres + [3.0, -2.0] + bend(centres[:, 1])
+    local = np.array([apply(local_transform(p0, p1, c, 1, "homography", one), c[None])[0] for c in centres])
+    assert np.abs(local - truth).max() < 1.0
+    assert np.abs(apply(one, centres) - truth).max() > 10.0  # where the pair's one transform sends a window
+    # too few points for a piece: the fallback
+    assert local_transform(p0[:5], p1[:5], centres[0], 1, "homography", one) is one
