@@ -139,14 +139,26 @@ def _consensus(p0: np.ndarray, p1: np.ndarray, model: str, threshold: float,
 
 
 def spread_points(points: np.ndarray, n: int) -> np.ndarray:
-    """Indices of up to ``n`` points spread over their extent (greedy farthest-point sampling)."""
+    """Indices of up to ``n`` points spread over their extent (greedy farthest-point sampling,
+    starting from the point nearest their mean)."""
     pts = np.asarray(points, np.float64)
     if len(pts) <= n:
         return np.arange(len(pts))
-    chosen = [int(np.argmin(np.linalg.norm(pts - pts.mean(0), axis=1)))]
-    dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    first = int(np.argmin(np.linalg.norm(pts - pts.mean(0), axis=1)))
+    # Squared distances on separate x and y arrays, updated in place: the same choices as with
+    # distances (same order), without an (N, 2) temporary and a square root per point and pick,
+    # which made a long strip pair's 100,000 inliers thinned to its budget take about a minute.
+    x, y = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    dist = (x - x[first]) ** 2 + (y - y[first]) ** 2
+    dx, dy = np.empty_like(x), np.empty_like(y)
+    chosen = [first]
     for _ in range(n - 1):
         k = int(np.argmax(dist))
         chosen.append(k)
-        dist = np.minimum(dist, np.linalg.norm(pts - pts[k], axis=1))
+        np.subtract(x, x[k], out=dx)
+        np.multiply(dx, dx, out=dx)
+        np.subtract(y, y[k], out=dy)
+        np.multiply(dy, dy, out=dy)
+        np.add(dx, dy, out=dx)
+        np.minimum(dist, dx, out=dist)
     return np.array(sorted(chosen))

@@ -15,7 +15,7 @@ from nacmosaic.grid import mosaic_grid
 from nacmosaic.match.base import get_matcher
 from nacmosaic.overlap import footprint, overlap_pairs
 from nacmosaic.register import RegistrationConfig, register_pair
-from nacmosaic.transforms import MODELS, apply, check_model, estimate, fit, residuals
+from nacmosaic.transforms import MODELS, apply, check_model, estimate, fit, residuals, spread_points
 from nacmosaic.warp import warp_to_grid
 
 
@@ -79,6 +79,27 @@ def _crop_tif(path, big, col, row, w, h, error_px=(0.0, 0.0)):
                        crs="EPSG:32610", transform=true @ Affine.translation(*error_px)) as ds:
         ds.write(big[row:row + h, col:col + w], 1)
     return open_frame(path)
+
+
+def test_spread_points_is_farthest_point_sampling():
+    """The same picks, in any case (ties included), as the plain definition: start at the point
+    nearest the mean, then always take the point farthest from all taken so far."""
+    def plain(pts, n):
+        chosen = [int(np.argmin(np.linalg.norm(pts - pts.mean(0), axis=1)))]
+        dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+        for _ in range(n - 1):
+            chosen.append(int(np.argmax(dist)))
+            dist = np.minimum(dist, np.linalg.norm(pts - pts[chosen[-1]], axis=1))
+        return sorted(chosen)
+
+    rng = np.random.default_rng(0)
+    for seed in range(5):
+        pts = np.round(np.random.default_rng(seed).normal(size=(1500, 2)) * [40, 2000])  # a band, with ties
+        assert spread_points(pts, 120).tolist() == plain(pts, 120)
+    pts = rng.uniform(0, 100, (50, 2))
+    assert spread_points(pts, 80).tolist() == list(range(50))  # fewer points than asked: all of them
+    picked = pts[spread_points(pts, 4)]
+    assert np.linalg.norm(picked[:, None] - picked[None], axis=2)[np.triu_indices(4, 1)].min() > 30
 
 
 def test_warp_to_grid_pull_moves_content(tmp_path):
