@@ -42,6 +42,10 @@ log = logging.getLogger(__name__)
 MIN_TILE = 64
 #: block side (pixels) of the working GeoTIFF and of the COG
 BLOCK_PX = 512
+#: GDAL block cache (MB) while the COG is written: GDAL's default, 5 % of the machine's memory,
+#: filled to 1.2 GB copying a full-size mosaic (1.95 GB) on a 24 GB machine, the build's peak;
+#: with 256 MB the copy peaked at 109 MB and took 38 s against 44-54 s
+COG_CACHE_MB = 256
 #: halo beyond the edge ramp (pixels), so the distance transform sees past the ramp
 RAMP_HALO_PX = 4
 #: box blur (pixels) smoothing the lit mask before it weights pixels, so seams avoid shadow areas
@@ -335,7 +339,7 @@ def write_cog(src: Path, dst: Path, named: Path | None = None) -> None:
     even when GDAL finishes it (on a full disk the COG driver does, leaving blocks cut short).
     ``named``: the path errors name (the final output ``dst`` is a temporary of), default ``dst``."""
     try:
-        with gdal_failures() as failures:
+        with gdal_failures() as failures, rasterio.Env(GDAL_CACHEMAX=COG_CACHE_MB):
             rasterio.shutil.copy(str(src), str(dst), driver="COG", compress="DEFLATE", blocksize=BLOCK_PX,
                                  overview_resampling="AVERAGE", overviews="AUTO", bigtiff="IF_SAFER",
                                  num_threads="ALL_CPUS")  # deflate is most of the copy; blocks compress apart
