@@ -5,8 +5,8 @@ Each frame k gets a correction ``H_k`` (3x3, grid pixels): a ground point that t
 georeferencing places at grid position p truly lies at ``H_k(p)``. A pair's correspondences
 (p_i, p_j) (the same ground point as placed by frames i and j) give residuals
 ``H_i(p_i) - H_j(p_j)`` in grid pixels. Fixed frames (the anchor, or a reference map) keep their
-given correction. Strips may add a smooth displacement along track (``along_track``, solved in
-:mod:`nacmosaic.adjust_alongtrack`); without it the plane-only solution below is unchanged.
+given correction. Strips may add a smooth displacement along track (``along_track``). The solve
+itself, planes alone or with splines, is :func:`nacmosaic.adjust_alongtrack.solve`.
 """
 
 from __future__ import annotations
@@ -17,10 +17,8 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 
-from nacmosaic.transforms import apply, check_model, fit
+from nacmosaic.transforms import check_model, fit
 
 log = logging.getLogger(__name__)
 
@@ -123,50 +121,20 @@ def adjust(n_frames: int, constraints: Sequence[Constraint], model: str, fixed: 
     (None = :data:`nacmosaic.alongtrack.DEFAULT_SMOOTHNESS`).
     """
     check_model(model)
-    k = _N_PARAMS[model]
     involved = sorted({c.i for c in constraints} | {c.j for c in constraints} | set(fixed))
     free = [f for f in involved if f not in fixed]
     index = {f: n for n, f in enumerate(free)}
     norms = {f: _norm(np.asarray(centres[f], float), float(scales[f])) for f in involved}
     theta0 = _start(constraints, model, fixed, involved, free, index, norms)
     strips = {f: s for f, s in (along_track or {}).items() if f in index}
-    if strips:
-        return _adjust_along_track(n_frames, constraints, model, fixed, free, strips, norms, scales, theta0,
-                                   regularization, smoothness, loss_scale_px)
-    weights = [np.sqrt(min(1.0, PAIR_WEIGHT_POINTS / max(len(c.points_i), 1))) for c in constraints]
-    reg_mask = np.ones(k, bool)
-    reg_mask[_TRANSLATION_PARAMS[model]] = False
-
-    def transforms(theta: np.ndarray) -> dict:
-        out = {f: np.asarray(h, float) for f, h in fixed.items()}
-        for f in free:
-            t = theta[index[f] * k:(index[f] + 1) * k]
-            out[f] = np.linalg.inv(norms[f]) @ _matrix(t, model) @ norms[f]
-        return out
-
-    def fun(theta: np.ndarray) -> np.ndarray:
-        hs = transforms(theta)
-        parts = [w * (apply(hs[c.i], c.points_i) - apply(hs[c.j], c.points_j)).ravel()
-                 for c, w in zip(constraints, weights)]
-        for f in free:
-            t = theta[index[f] * k:(index[f] + 1) * k]
-            parts.append(regularization * float(scales[f]) * t[reg_mask])
-        return np.concatenate(parts) if parts else np.zeros(0)
-
-    if free and constraints:
-        sparsity = _sparsity(constraints, free, index, k, int(reg_mask.sum()))
-        sol = least_squares(fun, theta0, jac_sparsity=sparsity, loss="soft_l1", f_scale=loss_scale_px,
-                            x_scale="jac", method="trf", max_nfev=MAX_SOLVER_EVALUATIONS)
-        theta, message = sol.x, sol.message
-    else:
-        theta, message = theta0, "nothing to solve"
-    hs = transforms(theta)
-    return Adjustment([hs.get(f) for f in range(n_frames)], _pair_rms(hs, constraints), str(message))
+    return _solve(n_frames, constraints, model, fixed, free, strips, norms, scales, theta0, regularization,
+                  smoothness, loss_scale_px)
 
 
-def _adjust_along_track(n_frames, constraints, model, fixed, free, strips, norms, scales, theta0,
-                        regularization, smoothness, loss_scale_px) -> Adjustment:
-    """:func:`adjust` with spline displacements for the frames in ``strips``."""
+def _solve(n_frames, constraints, model, fixed, free, strips, norms, scales, theta0, regularization, smoothness,
+           loss_scale_px) -> Adjustment:
+    """:func:`adjust`'s solve (:func:`nacmosaic.adjust_alongtrack.solve`), with spline
+    displacements for the frames in ``strips`` (none: the plane corrections alone)."""
     from nacmosaic.adjust_alongtrack import solve
     from nacmosaic.alongtrack import DEFAULT_SMOOTHNESS
 
@@ -174,16 +142,7 @@ def _adjust_along_track(n_frames, constraints, model, fixed, free, strips, norms
     hs, disp, rms, message = solve(constraints, model, fixed, free, strips, norms, scales, theta0, regularization,
                                    smooth, loss_scale_px, MAX_SOLVER_EVALUATIONS)
     return Adjustment([hs.get(f) for f in range(n_frames)], rms, message,
-                      [disp.get(f) for f in range(n_frames)])
-
-
-def _pair_rms(hs: Mapping[int, np.ndarray], constraints: Sequence[Constraint]) -> list[float]:
-    """RMS distance (pixels) between each constraint's points once both frames are corrected."""
-    rms = []
-    for c in constraints:
-        r = np.linalg.norm(apply(hs[c.i], c.points_i) - apply(hs[c.j], c.points_j), axis=1)
-        rms.append(float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan"))
-    return rms
+                      [disp.get(f) for f in range(n_frames)] if strips else [])
 
 
 def _start(constraints, model, fixed, involved, free, index, norms) -> np.ndarray:
@@ -227,23 +186,6 @@ def _spread_both_ways(points: np.ndarray) -> bool:
         return False
     spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(np.asarray(points, float).T)), 0.0))
     return bool(spread[0] >= CHAIN_MIN_SPREAD_RATIO * spread[1])
-
-
-def _sparsity(constraints, free, index, k, n_reg) -> lil_matrix:
-    rows = sum(2 * len(c.points_i) for c in constraints) + n_reg * len(free)
-    s = lil_matrix((rows, len(free) * k), dtype=np.int8)
-    r = 0
-    for c in constraints:
-        n = 2 * len(c.points_i)
-        for f in (c.i, c.j):
-            if f in index:
-                s[r:r + n, index[f] * k:(index[f] + 1) * k] = 1
-        r += n
-    for f in free:
-        for q in range(n_reg):
-            s[r, index[f] * k:(index[f] + 1) * k] = 1
-            r += 1
-    return s
 
 
 def best_connected(group: Sequence[int], constraints: Sequence[Constraint]) -> int:

@@ -1,5 +1,6 @@
-"""The global adjustment with along-track displacements (:mod:`nacmosaic.alongtrack`): every
-frame's plane correction ``H_k`` and, for strips, its spline ``D_k(t)``, solved together.
+"""The global adjustment's solve (:func:`nacmosaic.adjust.adjust` calls it): every frame's plane
+correction ``H_k`` and, for strips, its along-track spline ``D_k(t)`` (:mod:`nacmosaic.alongtrack`),
+solved together; with no strips, the plane corrections alone.
 
 Residuals are ``H_i(p_i) + D_i(t_i) - H_j(p_j) - D_j(t_j)`` in grid pixels over each constraint's
 correspondences (``t``: each point's frame line; D = 0 for frames without the model), robust

@@ -310,19 +310,7 @@ def test_refinement_along_a_narrow_le_re_overlap_holds_the_strip_ends(tmp_path):
     inliers and a square window on the band was skipped as under a fifth covered, so the pair
     kept only its coarse matches): 0.63 px RMS, first / middle / last tenth 0.33 / 0.64 / 0.78,
     1.17 px max; after: 0.23, 0.27 / 0.23 / 0.20, 0.49 px max."""
-    from nacmosaic.build import BuildConfig, build_mosaic
-    from synth.strip import StripConfig, write_strip
-
-    width, overlap = 400, 64
-    paths = []
-    for k in range(2):
-        err = PointingErrorConfig(drift_px=0.0 if k == 0 else 6.0, jitter_px=0.0 if k == 0 else 1.0,
-                                  jitter_period_lines=(1000.0, 3000.0), seed=k + 1)
-        cfg = StripConfig(width=width, lines=LINES, offset_x_m=k * (width - overlap) * 0.5, sun_azimuth_deg=0.0,
-                          sun_elevation_deg=15.0, error=err, dem_seed=7, shadow_reach_px=64)
-        paths.append(tmp_path / f"{'LR'[k]}E.tif")
-        write_strip(paths[-1], cfg)
-    report = build_mosaic(paths, tmp_path / "m.tif", BuildConfig(anchor="LE.tif"))
+    report = _build_le_re(tmp_path, drift_px=6.0, jitter_px=1.0, seeds=(1, 2), dem_seed=7)
     assert "along_track" in report["frames"][1] and report["pairs"][0]["accepted"]
     per_line = _line_errors(report["frames"][1], report)
     tenth = len(per_line) // 10
@@ -340,23 +328,30 @@ def test_an_le_re_pair_bending_by_tens_of_pixels_holds_on_its_first_registration
     (4 grid shifts, 126 s for the test) rescued it here (at full size it failed too); now the
     first holds (3457 matches, 35 s) and places the RE strip at 0.47 px RMS (the dense retry's
     twice as many matches: 0.32)."""
+    report = _build_le_re(tmp_path, drift_px=30.0, jitter_px=0.5, seeds=(0, 2), dem_seed=11)
+    pair = report["pairs"][0]
+    assert pair["accepted"] and pair["grid_shifts"] == 1, pair  # 1: the plain matcher, no dense retry
+    per_line = _line_errors(report["frames"][1], report)
+    assert float(np.sqrt(np.mean(per_line ** 2))) < 0.75
+
+
+def _build_le_re(tmp_path: Path, drift_px: float, jitter_px: float, seeds: tuple[int, int], dem_seed: int) -> dict:
+    """Render an LE/RE pair of 400 x LINES strips overlapping by 64 px, the LE error-free (the
+    anchor), the RE with ``drift_px`` of drift and ``jitter_px`` RMS jitter at 1000-3000-line
+    periods, and build it; returns the build report."""
     from nacmosaic.build import BuildConfig, build_mosaic
     from synth.strip import StripConfig, write_strip
 
     width, overlap = 400, 64
     paths = []
     for k in range(2):
-        err = PointingErrorConfig(drift_px=0.0 if k == 0 else 30.0, jitter_px=0.0 if k == 0 else 0.5,
-                                  jitter_period_lines=(1000.0, 3000.0), seed=2 * k)
+        err = PointingErrorConfig(drift_px=0.0 if k == 0 else drift_px, jitter_px=0.0 if k == 0 else jitter_px,
+                                  jitter_period_lines=(1000.0, 3000.0), seed=seeds[k])
         cfg = StripConfig(width=width, lines=LINES, offset_x_m=k * (width - overlap) * 0.5, sun_azimuth_deg=0.0,
-                          sun_elevation_deg=15.0, error=err, dem_seed=11, shadow_reach_px=64)
+                          sun_elevation_deg=15.0, error=err, dem_seed=dem_seed, shadow_reach_px=64)
         paths.append(tmp_path / f"{'LR'[k]}E.tif")
         write_strip(paths[-1], cfg)
-    report = build_mosaic(paths, tmp_path / "m.tif", BuildConfig(anchor="LE.tif"))
-    pair = report["pairs"][0]
-    assert pair["accepted"] and pair["grid_shifts"] == 1, pair  # 1: the plain matcher, no dense retry
-    per_line = _line_errors(report["frames"][1], report)
-    assert float(np.sqrt(np.mean(per_line ** 2))) < 0.75
+    return build_mosaic(paths, tmp_path / "m.tif", BuildConfig(anchor="LE.tif"))
 
 
 def _line_errors(row: dict, report: dict) -> np.ndarray:
