@@ -29,6 +29,8 @@ DAMPING_GROWTH = 10.0
 DAMPING_SHRINK = 3.0
 #: damping past which no step can lower the cost: the solve stops where it is
 DAMPING_MAX = 1e10
+#: the damping never shrinks below this (a Gauss-Newton step in all but name)
+DAMPING_MIN = 1e-12
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,7 @@ def minimize_soft_l1(fun: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.
         fall = cost - cost_new
         small_step = np.linalg.norm(step) <= STEP_TOLERANCE * (STEP_TOLERANCE + np.linalg.norm(x))
         x, r, cost = x_new, r_new, cost_new
-        damping = max(damping / DAMPING_SHRINK, 1e-12)
+        damping = max(damping / DAMPING_SHRINK, DAMPING_MIN)
         if fall <= COST_TOLERANCE * max(cost + fall, 1e-300):
             return RobustSolution(x, cost, evaluations, f"converged: cost fell by under {COST_TOLERANCE:g} "
                                                         f"of itself after {evaluations} evaluations")
