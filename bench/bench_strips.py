@@ -148,7 +148,7 @@ def _adjust_only(build, times: dict) -> dict:
     solve, found = build.adjust_frames, {}
 
     def adjust_then_stop(frames, results, model, anchor, reference, excluded, require_connected, grid,
-                         along_track="auto", knot_spacing=512.0, **kw):
+                         along_track="auto", knot_spacing=256.0, **kw):
         t = time.perf_counter()
         sol = solve(frames, results, model, anchor, reference, excluded, require_connected, grid, along_track,
                     knot_spacing, **kw)

@@ -28,10 +28,11 @@ from nacbase.errors import ParameterError
 #: a frame at least this many times longer (lines) than wide (samples) is a strip: ``auto`` gives
 #: it the along-track model (a NAC frame is 5-10x; the 2:1 or square frames of a sample set are not)
 ALONG_TRACK_ASPECT = 3.0
-#: default knot spacing (frame lines): a cubic spline then follows periods above about 2000 lines,
-#: the slow end of NAC jitter, while a pair's few hundred correspondences still put several in
-#: each span along a full-length strip
-DEFAULT_KNOT_SPACING_LINES = 512.0
+#: default knot spacing (frame lines): a cubic spline then follows periods above about 1000 lines,
+#: while a strip pair's 48 kept correspondences per 384-line refinement window still put dozens
+#: in each span. Against 512 (both benches' matches, bench/README.md): full size 0.47-1.15 px RMS
+#: against 0.64-1.08 (6 of 7 strips better), the 4-strip 5064 x 4096 set 0.81-1.22 against 0.97-1.54
+DEFAULT_KNOT_SPACING_LINES = 256.0
 #: weight of the smoothness prior: a second difference of 1 px between neighbouring coefficients
 #: costs like a residual of this many pixels, so spans without matches follow their neighbours
 DEFAULT_SMOOTHNESS = 1.0

@@ -29,8 +29,8 @@ def build_cmd(
     along_track: str = typer.Option("auto", "--along-track", help="auto, on or off: add to each frame's "
                                     "--model transform a smooth displacement along its lines (pointing drift "
                                     "of a pushbroom strip); auto = frames at least 3 times longer than wide."),
-    # 512 = nacmosaic.alongtrack.DEFAULT_KNOT_SPACING_LINES (not imported here: the CLI starts light)
-    knot_spacing: float = typer.Option(512.0, "--knot-spacing", help="Lines between the along-track "
+    # 256 = nacmosaic.alongtrack.DEFAULT_KNOT_SPACING_LINES (not imported here: the CLI starts light)
+    knot_spacing: float = typer.Option(256.0, "--knot-spacing", help="Lines between the along-track "
                                        "spline's knots (it follows periods above about 4 of them)."),
     anchor: Optional[str] = typer.Option(None, help="Frame kept fixed (file name or index; default best-connected)."),
     reference: Optional[Path] = typer.Option(None, help="Georeferenced basemap the mosaic is tied to."),
