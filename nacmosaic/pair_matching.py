@@ -166,21 +166,25 @@ def refine(job: PairJob, hc: np.ndarray, anchors_i: np.ndarray,
     ``anchors_j``: the inlier correspondences of the fit ``hc`` (i to j). A strip pair's windows
     tile its whole overlap along the strip, ends included, placed across it by the anchors
     (:func:`nacmosaic.strip_pairs.window_centres`), each warped by the local fit of the anchors
-    near it (:func:`nacmosaic.strip_pairs.local_transform`); any other pair's sit on up to
-    ``config.refine_windows`` spread anchors, warped by ``hc``."""
+    near it (:func:`nacmosaic.strip_pairs.local_transform`), each refining at most
+    ``config.strip_window_matches`` of its coarse matches (the matcher's ``capped``); any other
+    pair's sit on up to ``config.refine_windows`` spread anchors, warped by ``hc``."""
     col0, row0, col1, row1 = job.box
     size = job.config.refine_size
+    matcher = job.matcher
     if job.strip:
         centres = window_centres(job.box, anchors_i, size)
         axis = long_axis(job.box)
         pulls = [local_transform(anchors_i, anchors_j, c, axis, job.config.model, hc) for c in centres]
+        if job.config.strip_window_matches is not None:
+            matcher = matcher.capped(job.config.strip_window_matches)
     else:  # no more windows than it takes to tile the overlap once
         n_windows = min(job.config.refine_windows, max(1, int(math.ceil((col1 - col0) * (row1 - row0) / size ** 2))))
         centres = anchors_i[spread_points(anchors_i, n_windows)] if len(anchors_i) else np.zeros((0, 2))
         pulls = [hc] * len(centres)
     out_i, out_j = [], []
     for (cx, cy), pull in zip(centres, pulls):
-        found = _refine_window(job, pull, cx, cy)
+        found = _refine_window(job, matcher, pull, cx, cy)
         if found is not None:
             out_i.append(found[0])
             out_j.append(found[1])
@@ -202,8 +206,9 @@ def _covered(job: PairJob, common: np.ndarray) -> bool:
     return lines.mean() >= MIN_REFINE_COVERAGE and common.sum() >= MIN_REFINE_SIDE ** 2
 
 
-def _refine_window(job: PairJob, hc: np.ndarray, cx: float, cy: float):
-    """The locally consistent matches of one full-resolution window centred near (cx, cy), or None."""
+def _refine_window(job: PairJob, matcher, hc: np.ndarray, cx: float, cy: float):
+    """The locally consistent matches by ``matcher`` of one full-resolution window centred near
+    (cx, cy), or None."""
     col0, row0, col1, row1 = job.box
     size = job.config.refine_size
     x0 = int(np.clip(round(cx - size / 2), col0, max(col1 - size, col0)))
@@ -215,7 +220,7 @@ def _refine_window(job: PairJob, hc: np.ndarray, cx: float, cy: float):
     b = warp_to_grid(job.frame_j, job.grid, x0, y0, w, h, pull=hc)
     if not _covered(job, a.valid & b.valid):
         return None
-    m = job.matcher.match(a.values, b.values, a.valid, b.valid)
+    m = matcher.match(a.values, b.values, a.valid, b.valid)
     if len(m) < MIN_REFINE_MATCHES:
         return None
     qi = m.points0 + [x0, y0]

@@ -23,7 +23,7 @@ from nacmosaic.grid import MosaicGrid
 from nacmosaic.match.coherence import CoherentMatcher
 from nacmosaic.overlap import footprint
 from nacmosaic.pair_matching import CoarseFit, PairJob, coarse_fit, refine
-from nacmosaic.strip_pairs import local_rms, point_budget
+from nacmosaic.strip_pairs import POINTS_PER_WINDOW, STRIP_WINDOW_MATCHES, local_rms, point_budget
 from nacmosaic.transforms import apply, check_model, estimate, rms, spread_points
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,9 @@ class RegistrationConfig:
     is matched in pieces of about ``working_size`` along its length; a failed coarse match is
     retried at double resolution until it succeeds or the working images would exceed
     ``max_work_pixels``. ``refine_windows``/``refine_size``: local full-resolution windows used to
-    refine the coarse transform; ``refine_passes``: rounds of full-resolution matching (the first
+    refine the coarse transform; ``strip_window_matches``: coarse matches a strip pair's window
+    refines at most (None: all; :data:`nacmosaic.strip_pairs.STRIP_WINDOW_MATCHES`);
+    ``refine_passes``: rounds of full-resolution matching (the first
     is the refinement by the coarse fit, or the coarse match itself when the overlap was matched at
     full resolution), each later round with frame j warped by the latest fit. ``min_inliers`` and
     ``max_rms`` (pixels) reject weak pairs; ``max_points``: inliers kept per pair, spread over the
@@ -64,6 +66,7 @@ class RegistrationConfig:
     refine_windows: int = 8
     refine_size: int = 384
     refine_passes: int = 2
+    strip_window_matches: int | None = STRIP_WINDOW_MATCHES
     min_inliers: int = 25
     max_rms: float = 1.0
     max_points: int = 400
@@ -78,6 +81,9 @@ class RegistrationConfig:
         if self.working_size < MIN_WORKING_SIZE:
             raise ParameterError("working_size", f"{self.working_size}: must be at least {MIN_WORKING_SIZE} pixels")
         check_model(self.model)
+        if self.strip_window_matches is not None and self.strip_window_matches < POINTS_PER_WINDOW:
+            raise ParameterError("strip_window_matches", f"{self.strip_window_matches}: must be at least "
+                                 f"{POINTS_PER_WINDOW}, the matches a strip pair keeps per window")
         if self.refine_passes < 1:
             raise ParameterError("refine_passes", f"{self.refine_passes}: must be at least 1")
         check_mode(self.along_track)

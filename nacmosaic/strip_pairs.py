@@ -30,6 +30,12 @@ PIECE_PX = 512
 #: with its length, instead of the fixed ``max_points``): about one per 8 lines at the default
 #: 384 px windows
 POINTS_PER_WINDOW = 48
+#: coarse matches a strip pair's refinement window takes through the fine and refinement stages
+#: (the most confident in each block of cells, spread over the window): those stages cost about
+#: half of a window's matching at the 1000-2000 matches a lit 384 px window gives, yet the pair
+#: keeps only :data:`POINTS_PER_WINDOW` a window; twelve times that leaves the inlier tests and the
+#: local fits hundreds of points a window
+STRIP_WINDOW_MATCHES = 12 * POINTS_PER_WINDOW
 #: a piece holds at least this many times the points that determine its transform, so its fit
 #: (and the residual it leaves) is not driven by a handful of matches
 PIECE_POINTS_PER_PARAMETER = 4

@@ -301,6 +301,18 @@ def test_strip_refinement_windows_tile_the_whole_overlap_ends_included():
     assert np.allclose(c2[[0, -1], 0], [size / 2, 3000 - size / 2]) and np.all(np.abs(c2[:, 1] - 200 - 0.1 * c2[:, 0]) < 25)
 
 
+def test_a_strip_window_refines_no_fewer_matches_than_its_pair_keeps():
+    from nacbase.errors import ParameterError
+    from nacmosaic.register import RegistrationConfig
+    from nacmosaic.strip_pairs import POINTS_PER_WINDOW, STRIP_WINDOW_MATCHES
+
+    assert STRIP_WINDOW_MATCHES >= POINTS_PER_WINDOW
+    RegistrationConfig(strip_window_matches=None).validate()
+    with pytest.raises(ParameterError) as err:
+        RegistrationConfig(strip_window_matches=POINTS_PER_WINDOW - 1).validate()
+    assert err.value.parameter == "strip_window_matches"
+
+
 @pytest.mark.slow  # about 40 s: two rendered 400 x 4000 strips, one build with the learned matcher
 def test_refinement_along_a_narrow_le_re_overlap_holds_the_strip_ends(tmp_path):
     """An LE/RE pair (64 px overlap) whose RE strip drifts 6 px and jitters 1 px RMS at periods

@@ -349,6 +349,46 @@ def test_grid_shifts_pool_matches_from_half_cell_shifted_grids(patch_model):
     assert len(a) > 0 and np.array_equal(a.points0, b.points0) and np.array_equal(a.points1, b.points1)
 
 
+def test_spread_by_confidence_keeps_the_most_confident_match_of_each_block():
+    from nacmosaic.match.coarse_selection import spread_by_confidence
+
+    grid = (12, 20)  # 240 cells; a cap of 15 cuts them into 4 x 4 blocks (3 x 5 of them)
+    rng = np.random.default_rng(3)
+    i_ids = np.sort(rng.choice(240, 150, replace=False))
+    conf = rng.uniform(0.2, 1.0, len(i_ids))
+    pick = spread_by_confidence(i_ids, conf, grid, 15)
+    rows, cols = i_ids // 20, i_ids % 20
+    block = (rows // 4) * 5 + cols // 4
+    best = {b: i_ids[block == b][np.argmax(conf[block == b])] for b in np.unique(block)}
+    assert sorted(i_ids[pick].tolist()) == sorted(best.values()) and len(pick) <= 15
+    assert np.all(np.diff(pick) > 0)  # raster order kept
+    # no more matches than the cap: all of them, in their order
+    assert np.array_equal(spread_by_confidence(i_ids[:15], conf[:15], grid, 15), np.arange(15))
+    # a cap that no block size reaches exactly still holds: 7 blocks at most
+    assert len(spread_by_confidence(i_ids, conf, grid, 7)) <= 7
+
+
+def test_a_capped_matcher_refines_a_spread_subset_of_the_same_matches(patch_model):
+    """Capping picks coarse matches before the fine stage, which treats each match on its own:
+    the capped matches are the uncapped matcher's own, point for point, spread over image0."""
+    im0, im1 = shifted_pair()
+    base = LoftrOnnxMatcher(patch_model)
+    full = base.match(im0, im1)
+    capped = base.capped(40)
+    few = capped.match(im0, im1)
+    assert capped._coarse is base._coarse and base.options.max_matches is None
+    assert len(full) > 100 and 20 <= len(few) <= 40
+    index = {tuple(p): k for k, p in enumerate(full.points0)}
+    k = np.array([index[tuple(p)] for p in few.points0])
+    assert np.allclose(few.points1, full.points1[k], atol=1e-4)
+    # spread: every quarter of image0 holds some of them
+    h, w = im0.shape
+    quarters = {(int(x >= w / 2), int(y >= h / 2)) for x, y in few.points0}
+    assert quarters == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    sift = get_matcher("sift")
+    assert sift.capped(10) is sift  # no coarse stage to pick from early: all its matches
+
+
 def test_factories_refuse_unknown_options(patch_model):
     """An option a matcher does not take is an error naming it, never silently dropped."""
     with pytest.raises(ParameterError, match="symmetric_fine is not a LoFTR option") as err:
@@ -366,7 +406,8 @@ def test_factories_refuse_unknown_options(patch_model):
                                                  ("max_fine_std", 0.0, "must be positive"),
                                                  ("grid_shifts", 3, "must be 1, 2 or 4"),
                                                  ("border_rm", -1, "must be a non-negative"),
-                                                 ("max_size", 0, "must be a positive")])
+                                                 ("max_size", 0, "must be a positive"),
+                                                 ("max_matches", 0, "must be at least 1")])
 def test_loftr_options_name_the_bad_field(field, value, problem):
     with pytest.raises(ParameterError) as err:
         LoftrOptions(**{field: value})

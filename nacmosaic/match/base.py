@@ -71,6 +71,9 @@ class Matcher(Protocol):
     coarse grid); the coherence filter scales its neighbourhood by it. ``dense_variant()``: the
     same matcher matching on a denser grid (build's retry of a pair short of inliers), sharing its
     model, or None when it has none (no coarse grid, or already on shifted grids).
+    ``capped(max_matches)``: the same matcher returning at most about ``max_matches`` matches a
+    call, spread over image0, picked before its costly per-match stages; a matcher that cannot
+    pick them early returns itself (all its matches).
     :class:`MatcherBase` gives the defaults of a matcher without a coarse grid.
     """
 
@@ -82,15 +85,21 @@ class Matcher(Protocol):
 
     def dense_variant(self) -> "Matcher | None": ...
 
+    def capped(self, max_matches: int) -> "Matcher": ...
+
 
 class MatcherBase:
-    """The :class:`Matcher` defaults of a matcher without a coarse grid: one grid, no dense variant."""
+    """The :class:`Matcher` defaults of a matcher without a coarse grid: one grid, no dense
+    variant, no early cap."""
 
     name = "matcher"
     grid_shifts = 1
 
     def dense_variant(self) -> Matcher | None:
         return None
+
+    def capped(self, max_matches: int) -> Matcher:
+        return self
 
 
 def check_options(matcher: str, options: dict, allowed: tuple[str, ...]) -> None:

@@ -77,6 +77,30 @@ def _off_border(grid: tuple[int, int], border: int, extent: tuple[int, int] | No
     return ok.reshape(-1)
 
 
+def spread_by_confidence(i_ids: np.ndarray, conf: np.ndarray, grid: tuple[int, int], max_matches: int) -> np.ndarray:
+    """Indices into ``i_ids`` (row-major cells of image0's coarse ``grid`` = (rows, cols)) of at
+    most ``max_matches`` matches spread over the image: the grid is cut into square blocks of
+    cells, as small as leaves no more blocks than ``max_matches``, and each block keeps its most
+    confident match (``conf``; ties the first). All of them, in their order, when there are no
+    more than ``max_matches``; otherwise the picks in raster order of image0's cells."""
+    i_ids = np.asarray(i_ids, np.int64)
+    if max_matches < 1:
+        raise ModelError(f"max_matches must be at least 1 (got {max_matches})")
+    if len(i_ids) <= max_matches:
+        return np.arange(len(i_ids))
+    rows, cols = grid
+    side = max(1, int(np.ceil(np.sqrt(rows * cols / max_matches))))
+    while int(np.ceil(rows / side)) * int(np.ceil(cols / side)) > max_matches:
+        side += 1
+    per_row = int(np.ceil(cols / side))
+    block = (i_ids // cols // side) * per_row + (i_ids % cols) // side
+    # most confident first within each block, then the first of each block
+    order = np.lexsort((-np.asarray(conf, np.float64), block))
+    first = np.ones(len(order), bool)
+    first[1:] = block[order][1:] != block[order][:-1]
+    return np.sort(order[first])
+
+
 def cell_centres(ids: np.ndarray, grid_width: int, stride: int, offset: float = 0.0) -> np.ndarray:
     """(x, y) pixel positions (pixel-centre origin) of row-major coarse cell indices, float64 (N, 2)."""
     ids = np.asarray(ids, np.int64)

@@ -26,7 +26,7 @@ import numpy as np
 
 from nacbase.errors import ModelError, ParameterError
 from nacmosaic.match.base import Matches, MatcherBase
-from nacmosaic.match.coarse_selection import cell_centres, select_matches_from_features
+from nacmosaic.match.coarse_selection import cell_centres, select_matches_from_features, spread_by_confidence
 from nacmosaic.match.dual_softmax import DEFAULT_CHUNK, CoarseFeatures, coarse_confidence_rows
 from nacmosaic.match.loftr_prepare import PreparedPair, prepare_pair, shift_pair
 from nacmosaic.match.options import LoftrOptions
@@ -117,6 +117,11 @@ class LoftrPipeline(MatcherBase):
         if self.options.grid_shifts > 1:
             return None
         return self.with_options(self.options.dense_variant())
+
+    def capped(self, max_matches: int) -> "LoftrPipeline":
+        """This matcher refining at most ``max_matches`` coarse matches a call (``max_matches``
+        of :class:`~nacmosaic.match.options.LoftrOptions`): a shallow copy sharing the model."""
+        return self.with_options(replace(self.options, max_matches=max_matches))
 
     def _run_coarse(self, t0: np.ndarray, t1: np.ndarray):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -216,6 +221,10 @@ class LoftrPipeline(MatcherBase):
         info = {"seconds_coarse": time.perf_counter() - t_start}
         i_ids, j_ids, mconf = self.coarse_matches(pair, coarse)
         info["coarse_matches"] = int(len(i_ids))
+        if self.options.max_matches is not None:
+            per_grid = -(-self.options.max_matches // self.options.grid_shifts)
+            pick = spread_by_confidence(i_ids, mconf, pair.grid, per_grid)
+            i_ids, j_ids, mconf = i_ids[pick], j_ids[pick], mconf[pick]
         if len(i_ids) == 0:
             empty = np.zeros((0, 2))
             return empty, empty, np.zeros(0), info

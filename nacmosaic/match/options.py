@@ -57,7 +57,11 @@ class LoftrOptions:
     (half-window units, the larger of both ways'); None keeps them all. ``grid_shifts``: match on
     the coarse grid at 1, 2 or 4 half-cell shifts and pool the matches. ``refine``: move each
     match by the model's full-resolution refinement stage where the model has one
-    (:mod:`nacmosaic.match.refine`; a model without it ignores the setting).
+    (:mod:`nacmosaic.match.refine`; a model without it ignores the setting). ``max_matches``:
+    refine at most this many coarse matches per call, the most confident in each block of cells
+    spread over image0 (:func:`~nacmosaic.match.coarse_selection.spread_by_confidence`; shared
+    between the shifted grids); None refines them all. The fine and refinement stages cost about
+    half a call per 1400 matches, so a caller that keeps only a few dozen per image saves that.
     """
 
     max_size: int = DEFAULT_MAX_SIZE
@@ -67,11 +71,13 @@ class LoftrOptions:
     max_fine_std: float | None = None
     grid_shifts: int = 1
     refine: bool = True
+    max_matches: int | None = None
 
     def __post_init__(self) -> None:
         # plain Python values, whatever numeric types the caller passed (numpy ints, CLI floats)
         for name, kind in (("max_size", int), ("threshold", float), ("border_rm", int), ("two_way_fine", bool),
-                           ("max_fine_std", float), ("grid_shifts", int), ("refine", bool)):
+                           ("max_fine_std", float), ("grid_shifts", int), ("refine", bool),
+                           ("max_matches", int)):
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, kind(value))
@@ -83,6 +89,8 @@ class LoftrOptions:
             raise ParameterError("border_rm", f"must be a non-negative number of cells (got {self.border_rm})")
         if self.max_fine_std is not None and not self.max_fine_std > 0:
             raise ParameterError("max_fine_std", f"must be positive, in half-window units (got {self.max_fine_std})")
+        if self.max_matches is not None and self.max_matches < 1:
+            raise ParameterError("max_matches", f"must be at least 1 (got {self.max_matches})")
         if self.grid_shifts not in GRID_SHIFT_CHOICES:
             raise ParameterError("grid_shifts", f"must be 1, 2 or 4 (got {self.grid_shifts})")
 
