@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -58,6 +59,10 @@ MIN_VALID_WEIGHT = 1e-6
 #: mosaic pixels above which compositing warns first: 2**32 px is about 16 NAC frames (5064 x
 #: 52224 px each) side by side; a larger grid usually means a header claims a size its data does not fill
 LARGE_MOSAIC_PIXELS = 2**32
+#: tiles composed at once in one process (:attr:`ComposeConfig.threads`): a tile's warps and
+#: pyramid run mostly in numpy and OpenCV, which release the GIL, yet on one thread a full-size
+#: build composed on one of two cores; each thread holds one tile's arrays (about 0.3 GB at 1024 px)
+DEFAULT_COMPOSE_THREADS = max(1, min(os.cpu_count() or 1, 4))
 #: overviews add at most a third to a raster's pixels (1/4 + 1/16 + ...)
 OVERVIEW_SHARE = 1 / 3
 
@@ -66,19 +71,24 @@ OVERVIEW_SHARE = 1 / 3
 class ComposeConfig:
     """``blend``: strategy name (:data:`nacmosaic.blend.BLENDERS`); ``tile``: output tile side
     in pixels; ``edge_ramp``: distance (grid pixels) over which a frame's weight rises from its
-    edge or nodata; ``shadow_weight``: relative weight of shadowed pixels, so seams avoid them."""
+    edge or nodata; ``shadow_weight``: relative weight of shadowed pixels, so seams avoid them;
+    ``threads``: tiles composed at once by a build in one process (the serial engine; a Dask
+    cluster's workers set their own), each holding its warped frames and pyramid."""
 
     blend: str = "multiband"
     tile: int = 1024
     edge_ramp: float = 64.0
     shadow_weight: float = 0.05
     levels: int = 5
+    threads: int = DEFAULT_COMPOSE_THREADS
 
     def validate(self) -> None:
         """Raise :class:`ParameterError` for an unknown blend or a tile under :data:`MIN_TILE`."""
         if self.tile < MIN_TILE:
             raise ParameterError("tile", f"{self.tile}: must be at least {MIN_TILE} pixels")
         get_blender(self.blend)
+        if self.threads < 1:
+            raise ParameterError("threads", f"{self.threads}: must be at least 1")
 
 
 @dataclass(frozen=True)
@@ -235,7 +245,7 @@ def compose(placements: Sequence[Placement], grid: MosaicGrid, dst: Path, dtype:
     try:
         with open_raster(dst, "w", **output_profile(grid, dtype, nodata)) as out:
             blocks = (engine or SerialEngine()).map(compose_tile, [jobs[n] for n in todo], "compose tiles",
-                                                    bounded=True)
+                                                    bounded=True, threads=config.threads)
             for n, (block, has_data) in zip(todo, blocks):
                 written += has_data
                 out.write(block, 1, window=Window(*tiles[n]))

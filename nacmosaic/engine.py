@@ -79,12 +79,19 @@ class SerialEngine:
     def __init__(self) -> None:
         self.timings: list[StageTiming] = []
 
-    def map(self, fn: Callable, items: Iterable, description: str, *args, bounded: bool = False) -> Iterator:
-        """``fn(item, *args)`` for each item, in order, with a progress bar. ``bounded`` is
-        accepted for the same interface (a serial engine holds one result at a time anyway)."""
+    def map(self, fn: Callable, items: Iterable, description: str, *args, bounded: bool = False,
+            threads: int = 1) -> Iterator:
+        """``fn(item, *args)`` for each item, results in item order, with a progress bar.
+        ``threads``: tasks run at once on threads of this process, at most
+        :data:`IN_FLIGHT_PER_THREAD` per thread ahead of the consumer (``bounded`` is accepted for
+        the same interface: results are always held that few at a time). It pays only for tasks
+        whose work releases the GIL (numpy, OpenCV and GDAL do: compositing tiles)."""
         items = list(items)
-        return _timed(self, description, len(items), track((fn(item, *args) for item in items), description,
-                                                           len(items)))
+        if threads > 1 and len(items) > 1:
+            results = _threaded(fn, items, args, threads)
+        else:
+            results = (fn(item, *args) for item in items)
+        return _timed(self, description, len(items), track(results, description, len(items)))
 
     def close(self) -> None:
         """Nothing to release."""
@@ -162,11 +169,13 @@ class DaskEngine:
         """Worker threads the scheduler knows now."""
         return sum(self.client.nthreads().values())
 
-    def map(self, fn: Callable, items: Iterable, description: str, *args, bounded: bool = False) -> Iterator:
+    def map(self, fn: Callable, items: Iterable, description: str, *args, bounded: bool = False,
+            threads: int = 1) -> Iterator:
         """``fn(item, *args)`` for each item as Dask tasks, results yielded in item order with a
         progress bar. Without ``bounded`` every task is submitted at once (small results: pairs);
         with it, at most :data:`IN_FLIGHT_PER_THREAD` per worker thread are submitted but not
-        yet consumed (large results: tiles)."""
+        yet consumed (large results: tiles). ``threads`` is accepted for the same interface: the
+        cluster's workers set their own threads."""
         items = list(items)
         limit = max(IN_FLIGHT_PER_THREAD * max(self.workers, 1), 1) if bounded else max(len(items), 1)
         results = self._ordered(fn, items, args, limit)
@@ -198,6 +207,27 @@ class DaskEngine:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _threaded(fn: Callable, items: list, args: tuple, threads: int) -> Iterator:
+    """``fn(item, *args)`` on a pool of ``threads`` threads, yielded in item order, with at most
+    :data:`IN_FLIGHT_PER_THREAD` per thread submitted but not yet consumed (memory stays bounded
+    whatever the consumer's pace). Tasks not yet started when the consumer stops are cancelled."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    limit = IN_FLIGHT_PER_THREAD * threads
+    pending: deque = deque()
+    submitted = 0
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        try:
+            while submitted < len(items) or pending:
+                while submitted < len(items) and len(pending) < limit:
+                    pending.append(pool.submit(fn, items[submitted], *args))
+                    submitted += 1
+                yield pending.popleft().result()
+        finally:
+            for future in pending:
+                future.cancel()
 
 
 def _result(future, fn: Callable):

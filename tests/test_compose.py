@@ -102,11 +102,26 @@ def test_tiled_compose_equals_one_big_tile(tmp_path, blend):
         assert counts["tiles"] >= 1
     assert counts["tiles"] == 1
     assert np.abs(outs[0] - outs[1]).max() <= 1  # tiling is invisible
+    # tiles composed on threads: the same bytes as one after another
+    one, three = tmp_path / "t1.tif", tmp_path / "t3.tif"
+    for dst, threads in ((one, 1), (three, 3)):
+        compose(pls, g, dst, "uint8", 0, ComposeConfig(blend=blend, tile=96, threads=threads))
+    with rasterio.open(one) as a_ds, rasterio.open(three) as b_ds:
+        assert np.array_equal(a_ds.read(1), b_ds.read(1)) and np.array_equal(a_ds.read(1), outs[0])
     assert outs[1][:, :150].astype(float) == pytest.approx(big[:, :150].astype(float), abs=1.5)
     cog = tmp_path / "cog.tif"
     write_cog(tmp_path / "m96.tif", cog)
     with rasterio.open(cog) as ds:
         assert ds.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG" and ds.nodata == 0
+
+
+@pytest.mark.parametrize("field,value", [("tile", 8), ("threads", 0), ("blend", "smudge")])
+def test_compose_settings_name_the_bad_field(field, value):
+    from nacbase.errors import ParameterError
+
+    with pytest.raises(ParameterError) as err:
+        ComposeConfig(**{field: value}).validate()
+    assert err.value.parameter == field
 
 
 def test_weights_keep_seams_off_shadows_and_edges():

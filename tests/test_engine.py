@@ -30,6 +30,31 @@ def test_serial_engine_maps_in_order_and_times_the_stage():
     assert engine.timings[0].seconds >= 0
 
 
+def test_serial_engine_threads_keep_the_order_and_run_at_most_two_ahead_per_thread():
+    import threading
+    import time
+
+    started, lock = [], threading.Lock()
+
+    def slow_square(x, offset):
+        with lock:
+            started.append(x)
+        time.sleep(0.02 * (x % 3))  # later items often finish first
+        return x * x + offset
+
+    with SerialEngine() as engine:
+        results = engine.map(slow_square, list(range(12)), "squares", 1, threads=3)
+        first = next(results)
+        time.sleep(0.2)
+        ahead = len(started)
+        rest = list(results)
+    assert [first] + rest == [x * x + 1 for x in range(12)]
+    assert sorted(started) == list(range(12))
+    # one consumed, six (2 per thread) submitted beyond it at most
+    assert ahead <= 1 + 2 * 3, ahead
+    assert [(t.description, t.tasks) for t in engine.timings] == [("squares", 12)]
+
+
 def test_one_worker_and_no_scheduler_is_the_serial_engine():
     with open_engine(1, None) as engine:
         assert isinstance(engine, SerialEngine)
