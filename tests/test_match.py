@@ -389,6 +389,16 @@ def test_a_capped_matcher_refines_a_spread_subset_of_the_same_matches(patch_mode
     assert sift.capped(10) is sift  # no coarse stage to pick from early: all its matches
 
 
+def test_bundled_graphs_run_with_threads_that_sleep_between_runs():
+    """Spinning runtime threads took the cores the matcher's numpy work between graph runs needs."""
+    from nacmosaic.match.runtime import ALLOW_SPINNING
+
+    m = LoftrOnnxMatcher()
+    for session in (m._coarse, m._fine, m.refiner._session):
+        entry = session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
+        assert entry == ALLOW_SPINNING == "0"
+
+
 def test_factories_refuse_unknown_options(patch_model):
     """An option a matcher does not take is an error naming it, never silently dropped."""
     with pytest.raises(ParameterError, match="symmetric_fine is not a LoFTR option") as err:

@@ -16,11 +16,10 @@ Everything between and around the graphs is :class:`~nacmosaic.match.loftr.Loftr
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
-from nacbase.errors import ModelError, first_line
+from nacbase.errors import ModelError
 from nacmosaic.match.base import register_matcher
 from nacmosaic.match.dual_softmax import CoarseFeatures
 from nacmosaic.match.loftr import LoftrPipeline
@@ -32,6 +31,7 @@ from nacmosaic.match.manifest import (
 )
 from nacmosaic.match.options import LoftrOptions
 from nacmosaic.match.refine import PatchRefiner
+from nacmosaic.match.runtime import open_session
 
 
 class LoftrOnnxMatcher(LoftrPipeline):
@@ -45,8 +45,6 @@ class LoftrOnnxMatcher(LoftrPipeline):
 
     def __init__(self, model_path: str | os.PathLike | None = None, options: LoftrOptions = LoftrOptions(),
                  providers: list[str] | None = None) -> None:
-        import onnxruntime as ort
-
         self.manifest: ModelManifest = read_model_manifest(find_model_manifest(model_path))
         self.manifest.verify()
         m = self.manifest
@@ -54,8 +52,8 @@ class LoftrOnnxMatcher(LoftrPipeline):
         self.fine_window, self.coarse_offset = m.fine_window, m.coarse_offset
         super().__init__(options, m.threshold, m.border_rm)
         providers = list(providers) if providers else ["CPUExecutionProvider"]
-        self._coarse = self._session(ort, m.coarse, providers)
-        self._fine = self._session(ort, m.fine, providers)
+        self._coarse = open_session(m.coarse, providers)
+        self._fine = open_session(m.fine, providers)
         self._coarse_in = [i.name for i in self._coarse.get_inputs()]
         self._coarse_out = [o.name for o in self._coarse.get_outputs()]
         self._fine_inputs = {i.name: i.type for i in self._fine.get_inputs()}
@@ -76,13 +74,6 @@ class LoftrOnnxMatcher(LoftrPipeline):
             self.fixed_hw = (int(shape[2]), int(shape[3]))
         if m.refine is not None:
             self.refiner = _refiner(m, providers)
-
-    @staticmethod
-    def _session(ort, path: Path, providers: list[str]):
-        try:
-            return ort.InferenceSession(str(path), providers=providers)
-        except Exception as err:  # onnxruntime raises its own untyped errors for bad protobufs
-            raise ModelError(f"{path}: not a loadable ONNX graph ({first_line(err, 160)})") from None
 
     def _run_coarse(self, t0, t1):
         outs = self._coarse.run(None, {self._coarse_in[0]: t0, self._coarse_in[1]: t1})

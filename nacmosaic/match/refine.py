@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from nacbase.errors import ModelError, first_line
+from nacbase.errors import ModelError
 from nacmosaic.match.options import DEFAULT_REFINE_ITERATIONS as DEFAULT_ITERATIONS
 from nacmosaic.match.options import DEFAULT_REFINE_MAX_CORRECTION_PX as DEFAULT_MAX_CORRECTION_PX
 from nacmosaic.match.options import DEFAULT_REFINE_MAX_SCALE_PX as DEFAULT_MAX_SCALE_PX
 from nacmosaic.match.patches import extract_patches
+from nacmosaic.match.runtime import open_session
 
 
 #: matches per graph run: the runtime keeps the memory of its largest run (about 0.14 MB a match,
@@ -50,14 +51,9 @@ class PatchRefiner:
     def __init__(self, graph: str | Path, patch: int, max_scale_px: float = DEFAULT_MAX_SCALE_PX,
                  max_correction_px: float = DEFAULT_MAX_CORRECTION_PX, iterations: int = DEFAULT_ITERATIONS,
                  providers: list[str] | None = None) -> None:
-        import onnxruntime as ort
-
         self.patch, self.max_scale_px = int(patch), float(max_scale_px)
         self.max_correction_px, self.iterations = float(max_correction_px), int(iterations)
-        try:
-            self._session = ort.InferenceSession(str(graph), providers=list(providers or ["CPUExecutionProvider"]))
-        except Exception as err:  # onnxruntime raises its own untyped errors for bad protobufs
-            raise ModelError(f"{graph}: not a loadable ONNX graph ({first_line(err, 160)})") from None
+        self._session = open_session(graph, providers)
         self._input = self._session.get_inputs()[0].name
 
     def run_graph(self, patches: np.ndarray) -> np.ndarray:
