@@ -53,7 +53,8 @@ INVERSE_ITERATIONS = 4
 CURVE_SAMPLES = 257
 #: the fixed-point inversion stops once an iteration moves the displacement by less (pixels)
 INVERSE_TOLERANCE_PX = 1e-4
-#: compositing solves the displacement on a lattice at most this many output pixels apart...
+#: compositing solves the mapping from output to frame pixels (displacement, plane correction,
+#: georeferencing) on a lattice at most this many output pixels apart...
 LATTICE_MAX_STEP = 16
 #: ...and finer where needed to keep its interpolation this close to the solve (pixels)
 LATTICE_TOLERANCE_PX = 0.01
@@ -215,26 +216,48 @@ class DisplacedPull:
     def source(self, frame, grid, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Frame pixel-centre coordinates (sx, sy) sampled for output grid pixels (gx, gy) of
         ``grid``: p = H^-1(q - d(q)), with the displacement d(q) = D(t(p)) solved by fixed-point
-        steps (:meth:`displacement_at`). On a 2-D window d is solved on a lattice of every
-        :meth:`lattice_step`-th pixel and interpolated (bilinear) between: d is smooth, the
-        interpolation is off by at most :data:`LATTICE_TOLERANCE_PX`, and the geometry itself (H,
-        the frame's georeferencing) is still evaluated at every pixel."""
-        from nacmosaic.grid import grid_to_frame
+        steps (:meth:`displacement_at`), then the frame's georeferencing.
 
+        On a 2-D window (a regular grid of pixels, as :func:`nacmosaic.warp.warp_to_grid` makes) the whole
+        mapping is solved exactly on a lattice of every :meth:`lattice_step`-th pixel and
+        interpolated (bilinear) between, as GDAL's approximate transformer does along rows: d is
+        smooth, H and the georeferencing are smoother still. The interpolation is checked against
+        the exact mapping at the centre of every lattice cell, where its error peaks; where it
+        strays more than :data:`LATTICE_TOLERANCE_PX` there (at a strip's first and last lines,
+        where D stops bending, 0.013-0.026 px at a 16 px step) or the mapping is undefined at a
+        node, the lattice step halves, down to solving every pixel."""
         gx, gy = np.asarray(gx, np.float64), np.asarray(gy, np.float64)
         step = self.lattice_step
-        if gx.ndim == 2 and step > 1 and min(gx.shape) > 2 * step:
-            rows, r_seg, r_t = _lattice_axis(gx.shape[0], step)
-            cols, c_seg, c_t = _lattice_axis(gx.shape[1], step)
-            coarse = self.displacement_at(frame, grid, gx[np.ix_(rows, cols)], gy[np.ix_(rows, cols)])
-            # across first, on the lattice's few rows; then along, gathering whole rows (cheap)
-            across = coarse[:, c_seg] * (1.0 - c_t)[None, :, None] + coarse[:, c_seg + 1] * c_t[None, :, None]
-            d = across[r_seg] * (1.0 - r_t)[:, None, None]
-            d += across[r_seg + 1] * r_t[:, None, None]
-        else:
-            d = self.displacement_at(frame, grid, gx, gy)
+        while gx.ndim == 2 and step > 1 and min(gx.shape) > 2 * step:
+            interpolated = self._on_lattice(frame, grid, gx, gy, step)
+            if interpolated is not None:
+                return interpolated
+            step //= 2
+        return self._exact(frame, grid, gx, gy)
+
+    def _exact(self, frame, grid, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`source` solved at every given point."""
+        from nacmosaic.grid import grid_to_frame
+
+        d = self.displacement_at(frame, grid, gx, gy)
         px, py = _project(self.matrix, gx - d[..., 0], gy - d[..., 1])
         return grid_to_frame(frame, grid, px, py)
+
+    def _on_lattice(self, frame, grid, gx: np.ndarray, gy: np.ndarray, step: int):
+        """:meth:`source` interpolated from a lattice of every ``step``-th pixel of the 2-D
+        window (gx, gy), or None when the check at the lattice cells' centres fails."""
+        rows, cols = _lattice_nodes(gx.shape[0], step), _lattice_nodes(gx.shape[1], step)
+        nodes = np.ix_(rows, cols)
+        sx, sy = self._exact(frame, grid, gx[nodes], gy[nodes])
+        if not (np.isfinite(sx).all() and np.isfinite(sy).all()):
+            return None
+        # the cells' centres, where a bilinear interpolant strays most from a smooth mapping: there
+        # it is the mean of the cell's four corners (and so are a regular grid's coordinates)
+        ex, ey = self._exact(frame, grid, _cell_means(gx[nodes]), _cell_means(gy[nodes]))
+        if not np.hypot(_cell_means(sx) - ex, _cell_means(sy) - ey).max() <= LATTICE_TOLERANCE_PX:
+            return None
+        along_rows, along_cols = _hat_weights(gx.shape[0], rows), _hat_weights(gx.shape[1], cols)
+        return along_rows @ (sx @ along_cols.T), along_rows @ (sy @ along_cols.T)
 
     def displacement_at(self, frame, grid, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
         """d(q) (shape of ``gx`` + (2,), grid pixels) at output grid pixels q = (gx, gy): fixed-point
@@ -257,9 +280,9 @@ class DisplacedPull:
 
     @cached_property
     def lattice_step(self) -> int:
-        """Lattice spacing (output pixels) of :meth:`source`: the largest power of two up to
-        :data:`LATTICE_MAX_STEP` whose bilinear error bound, step^2 / 8 times the largest
-        second difference of D between whole lines, stays under :data:`LATTICE_TOLERANCE_PX`
+        """First lattice spacing (output pixels) :meth:`source` tries: the largest power of two
+        up to :data:`LATTICE_MAX_STEP` whose bilinear error bound for D, step^2 / 8 times its
+        largest second difference between whole lines, stays under :data:`LATTICE_TOLERANCE_PX`
         (output and frame pixels are taken as alike in size: mosaics keep the finest input's)."""
         if self.displacement.lines < 3:
             return 1
@@ -270,16 +293,27 @@ class DisplacedPull:
         return step
 
 
-def _lattice_axis(n: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Lattice indices along an axis of ``n`` pixels (every ``step``-th and the last), and per
-    pixel its lattice segment and position within it (0..1)."""
+def _lattice_nodes(n: int, step: int) -> np.ndarray:
+    """Lattice indices along an axis of ``n`` pixels: every ``step``-th and the last."""
     nodes = np.arange(0, n, step)
-    if nodes[-1] != n - 1:
-        nodes = np.append(nodes, n - 1)
+    return nodes if nodes[-1] == n - 1 else np.append(nodes, n - 1)
+
+
+def _hat_weights(n: int, nodes: np.ndarray) -> np.ndarray:
+    """(n, len(nodes)) linear-interpolation weights of every pixel of an axis from the lattice
+    ``nodes`` on it (two nonzero weights a row, summing to 1)."""
     i = np.arange(n)
     seg = np.minimum(np.searchsorted(nodes, i, side="right") - 1, len(nodes) - 2)
     t = (i - nodes[seg]) / (nodes[seg + 1] - nodes[seg])
-    return nodes, seg, t
+    w = np.zeros((n, len(nodes)))
+    w[i, seg] = 1.0 - t
+    w[i, seg + 1] += t
+    return w
+
+
+def _cell_means(a: np.ndarray) -> np.ndarray:
+    """The mean of each lattice cell's four corner values of ``a`` (rows, cols): (rows-1, cols-1)."""
+    return (a[:-1, :-1] + a[1:, :-1] + a[:-1, 1:] + a[1:, 1:]) / 4.0
 
 
 def _project(p: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -144,15 +144,21 @@ def clamp_to_inputs(out: np.ndarray, values: Sequence[np.ndarray], weights: Sequ
         inside = w > 0
         if not inside.any():
             continue
-        low = np.where(inside, v, np.inf).astype(np.float32)
-        high = np.where(inside, v, -np.inf).astype(np.float32)
+        v = np.asarray(v, np.float32)
+        low = np.where(inside, v, np.float32(np.inf))
+        high = np.where(inside, v, np.float32(-np.inf))
         if radius > 0:
             low = cv2.erode(low, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
             high = cv2.dilate(high, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
         np.minimum(lo, low, out=lo)
         np.maximum(hi, high, out=hi)
     covered = lo <= hi
-    return np.where(covered, np.clip(out, np.where(covered, lo, 0), np.where(covered, hi, 0)), out)
+    # np.clip with array bounds, in place and only where covered (lo <= hi there): the same
+    # numbers, without its slow path and the temporaries
+    clamped = np.array(out, copy=True)
+    np.maximum(clamped, lo, out=clamped, where=covered)
+    np.minimum(clamped, hi, out=clamped, where=covered)
+    return clamped
 
 
 def _down(img: np.ndarray) -> np.ndarray:

@@ -260,10 +260,11 @@ def read_window(frame: Frame, src_x: np.ndarray, src_y: np.ndarray,
     inside = finite & (src_x > -1) & (src_y > -1) & (src_x < frame.width) & (src_y < frame.height)
     if not inside.any():
         return values, valid
-    x0 = max(int(math.floor(src_x[inside].min())) - READ_PAD_PX, 0)
-    y0 = max(int(math.floor(src_y[inside].min())) - READ_PAD_PX, 0)
-    x1 = min(int(math.ceil(src_x[inside].max())) + READ_PAD_PX + 1, frame.width)  # exclusive end
-    y1 = min(int(math.ceil(src_y[inside].max())) + READ_PAD_PX + 1, frame.height)
+    # extremes over the inside points without copying them out (a window is millions of points)
+    x0 = max(int(math.floor(np.min(src_x, where=inside, initial=np.inf))) - READ_PAD_PX, 0)
+    y0 = max(int(math.floor(np.min(src_y, where=inside, initial=np.inf))) - READ_PAD_PX, 0)
+    x1 = min(int(math.ceil(np.max(src_x, where=inside, initial=-np.inf))) + READ_PAD_PX + 1, frame.width)  # exclusive
+    y1 = min(int(math.ceil(np.max(src_y, where=inside, initial=-np.inf))) + READ_PAD_PX + 1, frame.height)
     win_w, win_h = x1 - x0, y1 - y0
     # Source pixels per output pixel, from the coordinate gradients.
     step = _sampling_step(src_x, src_y)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from rasterio.enums import Resampling
+from rasterio.enums import MaskFlags, Resampling
 from rasterio.windows import Window
 
 
@@ -66,15 +66,23 @@ def read_pixels(ds, model: PixelModel | None, width: int, window: Window,
     kw = dict(window=win)
     if out_shape is not None:
         kw.update(out_shape=out_shape, resampling=resampling)
-    data = ds.read(1, masked=False, **kw).astype(np.float64)
-    mkw = dict(kw, resampling=Resampling.nearest) if out_shape is not None else kw
-    valid = ds.read_masks(1, **mkw) > 0
-    valid &= np.isfinite(data)
+    stored = ds.read(1, masked=False, **kw)
+    # float32 holds every 8- and 16-bit value exactly, so a stored value that needs no conversion
+    # skips the float64 copy (a frame window is millions of pixels, read for every tile)
+    exact32 = model.identity and stored.dtype.kind in "ui" and stored.dtype.itemsize <= 2
+    data = stored.astype(np.float32 if exact32 else np.float64)
+    if ds.mask_flag_enums[0] == [MaskFlags.all_valid]:  # no nodata, no mask: nothing to read
+        valid = np.ones(data.shape, bool)
+    else:
+        mkw = dict(kw, resampling=Resampling.nearest) if out_shape is not None else kw
+        valid = ds.read_masks(1, **mkw) > 0
+    if stored.dtype.kind == "f":
+        valid &= np.isfinite(data)
     if model.valid_min is not None or model.valid_max is not None:
         valid &= _in_range(model, data)
         if out_shape is not None and resampling != Resampling.nearest:
             valid &= ~_special_blocks(ds, model, win, out_shape)
-    values = model.convert(data)
+    values = data if exact32 else model.convert(data)
     values[~valid] = 0.0
     if model.mirror_samples:
         values, valid = values[:, ::-1].copy(), valid[:, ::-1].copy()
