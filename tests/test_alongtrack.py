@@ -459,6 +459,14 @@ def test_displaced_pull_on_a_lattice_matches_the_per_pixel_solve(tmp_path):
     assert 0 < err.max() < LATTICE_TOLERANCE_PX + INVERSE_TOLERANCE_PX
     back = apply(h, np.column_stack([sx.ravel(), sy.ravel()])) + disp.at(sy.ravel())
     assert np.abs(back - np.column_stack([gx.ravel(), gy.ravel()])).max() < LATTICE_TOLERANCE_PX + 2 * INVERSE_TOLERANCE_PX
+    # across the strip's first line, where D stops bending (it holds its end value beyond), the
+    # lattice's check finds the kink and solves finer there: still within the tolerance
+    gy, gx = np.mgrid[-60:200, 20:280].astype(np.float64)
+    sx, sy = pull.source(frame, grid, gx, gy)
+    ex, ey = pull._exact(frame, grid, gx, gy)
+    coarse = pull._on_lattice(frame, grid, gx, gy, 8)
+    assert coarse is None or np.hypot(coarse[0] - ex, coarse[1] - ey).max() <= LATTICE_TOLERANCE_PX
+    assert np.hypot(sx - ex, sy - ey).max() <= LATTICE_TOLERANCE_PX
 
 
 def test_a_strip_windows_local_transform_follows_the_bend_one_transform_misses():
