@@ -61,7 +61,9 @@ MIN_VALID_WEIGHT = 1e-6
 LARGE_MOSAIC_PIXELS = 2**32
 #: tiles composed at once in one process (:attr:`ComposeConfig.threads`): a tile's warps and
 #: pyramid run mostly in numpy and OpenCV, which release the GIL, yet on one thread a full-size
-#: build composed on one of two cores; each thread holds one tile's arrays (about 0.3 GB at 1024 px)
+#: build composed on one of two cores; each thread holds one tile's arrays. On 4 strips of 5064 x
+#: 4096 from one pair cache, 2 threads against 1: compose tiles 14.3-17.2 s against 22.1-24.0, peak
+#: RSS 757 against 493 MB; a full-size build peaked at 1456 MB, in compose
 DEFAULT_COMPOSE_THREADS = max(1, min(os.cpu_count() or 1, 4))
 #: overviews add at most a third to a raster's pixels (1/4 + 1/16 + ...)
 OVERVIEW_SHARE = 1 / 3
