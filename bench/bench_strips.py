@@ -25,6 +25,7 @@ import json
 import resource
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -187,6 +188,7 @@ def child(spec: dict) -> None:
     from nacmosaic.register import RegistrationConfig
 
     times: dict[str, float] = {}
+    times_lock = threading.Lock()  # compose reads windows on several threads
 
     def timed(name, fn):
         def wrapper(*a, **k):
@@ -194,7 +196,8 @@ def child(spec: dict) -> None:
             try:
                 return fn(*a, **k)
             finally:
-                times[name] = times.get(name, 0.0) + time.perf_counter() - t
+                with times_lock:
+                    times[name] = times.get(name, 0.0) + time.perf_counter() - t
         return wrapper
 
     build.load_frames = timed("frame statistics (read)", build.load_frames)

@@ -306,7 +306,7 @@ def test_a_strip_window_refines_no_fewer_matches_than_its_pair_keeps():
     from nacmosaic.register import RegistrationConfig
     from nacmosaic.strip_pairs import POINTS_PER_WINDOW, STRIP_WINDOW_MATCHES
 
-    assert STRIP_WINDOW_MATCHES >= POINTS_PER_WINDOW
+    RegistrationConfig(strip_window_matches=STRIP_WINDOW_MATCHES).validate()
     RegistrationConfig(strip_window_matches=None).validate()
     with pytest.raises(ParameterError) as err:
         RegistrationConfig(strip_window_matches=POINTS_PER_WINDOW - 1).validate()
@@ -464,8 +464,7 @@ def test_displaced_pull_on_a_lattice_matches_the_per_pixel_solve(tmp_path):
     gy, gx = np.mgrid[-60:200, 20:280].astype(np.float64)
     sx, sy = pull.source(frame, grid, gx, gy)
     ex, ey = pull._exact(frame, grid, gx, gy)
-    coarse = pull._on_lattice(frame, grid, gx, gy, 8)
-    assert coarse is None or np.hypot(coarse[0] - ex, coarse[1] - ey).max() <= LATTICE_TOLERANCE_PX
+    assert pull._on_lattice(frame, grid, gx, gy, 8) is None  # the check catches the kink at 8 px
     assert np.hypot(sx - ex, sy - ey).max() <= LATTICE_TOLERANCE_PX
 
 

@@ -366,6 +366,9 @@ def test_spread_by_confidence_keeps_the_most_confident_match_of_each_block():
     assert np.array_equal(spread_by_confidence(i_ids[:15], conf[:15], grid, 15), np.arange(15))
     # a cap that no block size reaches exactly still holds: 7 blocks at most
     assert len(spread_by_confidence(i_ids, conf, grid, 7)) <= 7
+    with pytest.raises(ParameterError) as err:
+        spread_by_confidence(i_ids, conf, grid, 0)
+    assert err.value.parameter == "max_matches"
 
 
 def test_a_capped_matcher_refines_a_spread_subset_of_the_same_matches(patch_model):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nacbase.errors import ModelError
+from nacbase.errors import ModelError, ParameterError
 from nacmosaic.match.dual_softmax import DEFAULT_CHUNK, CoarseFeatures, dual_softmax_best
 
 
@@ -85,7 +85,7 @@ def spread_by_confidence(i_ids: np.ndarray, conf: np.ndarray, grid: tuple[int, i
     more than ``max_matches``; otherwise the picks in raster order of image0's cells."""
     i_ids = np.asarray(i_ids, np.int64)
     if max_matches < 1:
-        raise ModelError(f"max_matches must be at least 1 (got {max_matches})")
+        raise ParameterError("max_matches", f"must be at least 1 (got {max_matches})")
     if len(i_ids) <= max_matches:
         return np.arange(len(i_ids))
     rows, cols = grid
